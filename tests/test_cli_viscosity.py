@@ -289,3 +289,169 @@ def test_progress_bar(capsys):
         adv(1)
         raise ValueError("boom")
     assert capsys.readouterr().err == ""  # no stale bar above the error line
+
+
+# ------------------------------------------------------------------------------------------------
+# your own data: export the simulator's training set, train from the file, malformed files
+# ------------------------------------------------------------------------------------------------
+ROUND_TRIP = {"points": 300, "seed": 3}  # 100 recordings per liquid; train_sensor_model then uses U = N_train
+
+
+@pytest.fixture(scope="module")
+def simulator_models():
+    """The reference: training directly from the simulated rig (as `viscosity train --seed 3 --points 300`)."""
+    kw = {"seed": ROUND_TRIP["seed"], "n_points": ROUND_TRIP["points"]}
+    return {"auto": REAL_TRAIN(**kw).model, "vfe": REAL_TRAIN(**kw, kind="vfe").model}
+
+
+def _probe_inputs():
+    th, f, a = np.meshgrid(np.linspace(-0.5, 3.5, 5), np.linspace(0.3, 1.1, 7), np.linspace(-25, 25, 3), indexing="ij")
+    import torch
+
+    return torch.as_tensor(np.column_stack([th.ravel(), f.ravel(), a.ravel()]), dtype=torch.float64)
+
+
+def _export_and_train(capsys, tmp_path, *extra_export, kind="auto"):
+    f = tmp_path / ("train_raw.csv" if "--raw" in extra_export else "train.csv")
+    rc, _, err = run(capsys, "viscosity", "export-data", "--out", str(f), "--points", str(ROUND_TRIP["points"]),
+                     "--seed", str(ROUND_TRIP["seed"]), *extra_export)
+    assert rc == 0, err
+    rc, _, err = run(capsys, "viscosity", "train", "--data", str(f), "--seed", str(ROUND_TRIP["seed"]),
+                     "--kind", kind, "--out", str(tmp_path / "m"))
+    assert rc == 0, err
+    return f, V.load_sensor_model(tmp_path / "m")
+
+
+def test_feature_file_round_trip_gives_the_simulator_model(capsys, tmp_path, monkeypatch, simulator_models):
+    """The feature form holds the simulator's numbers exactly (repr of float64), with grasp ids: the
+    same inputs, split and fit, so the model is the same bit for bit."""
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)
+    _, gp = _export_and_train(capsys, tmp_path)
+    ref = simulator_models["auto"]
+    assert gp.kind == ref.kind and gp.meta["num_valid"] == ref.meta["num_valid"] > 0
+    for k, m in ref.meta["validation"].items():
+        assert (gp.meta["validation"][k]["nll"], gp.meta["validation"][k]["rmse"]) == (m["nll"], m["rmse"])
+    X = _probe_inputs()
+    (m1, v1), (m2, v2) = gp.predict(X), ref.predict(X)
+    assert (m1 == m2).all() and (v1 == v2).all()
+
+
+def test_raw_file_round_trip_gives_the_simulator_model(capsys, tmp_path, monkeypatch, simulator_models):
+    """The raw form holds the simulator's counts exactly; the reader runs each recording through
+    features_from_texels on its own, while the simulator featurizes a liquid's recordings in one
+    batch, padded to the batch's widest set of varying texels. The padding changes the size of the
+    eigenproblem and so the rounding: features agree to ≲ 1e-14 (bound 1e-13 ≈ 450 ulp of 1), and
+    the log-floor targets ln(y + 0.02) then move by ≤ 1e-13 / 0.02 = 5e-12. VFE's objective is
+    smooth in the targets, so its fit moves by a small multiple of that: rel 1e-9 leaves a factor
+    200. (FITC's fit amplifies such differences far more — its L-BFGS path branches — so the exact
+    comparison is made with VFE; the feature-form round trip above is exact for both.)"""
+    from bayesense.features.tactile import features_from_texels
+    from bayesense.sim.bottle_data import collect_training_data
+    from bayesense.tables import read_viscosity_training
+
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)
+    f, gp = _export_and_train(capsys, tmp_path, "--raw", kind="vfe")
+    d = collect_training_data(n_points=ROUND_TRIP["points"], seed=ROUND_TRIP["seed"], keep_texels=True)
+    s = read_viscosity_training(f)
+    assert s.form == "raw" and s.rate_hz == 30.0
+    np.testing.assert_array_equal(s.theta, d.theta)
+    np.testing.assert_array_equal(s.actions, d.actions)
+    np.testing.assert_array_equal(s.groups, d.grasp_id)
+    # the reader's features are features_from_texels of each recording, bit for bit
+    np.testing.assert_array_equal(s.features, np.stack([features_from_texels(x, 30.0) for x in d.texels]))
+    np.testing.assert_allclose(s.features, d.features, rtol=0, atol=1e-13)
+    ref = simulator_models["vfe"]
+    assert gp.meta["num_valid"] == ref.meta["num_valid"]
+    for key in ("nll", "rmse"):
+        assert gp.meta["validation"]["vfe"][key] == pytest.approx(ref.meta["validation"]["vfe"][key], rel=1e-9, abs=0)
+    X = _probe_inputs()
+    (m1, v1), (m2, v2) = gp.predict(X), ref.predict(X)
+    np.testing.assert_allclose(m1.numpy(), m2.numpy(), rtol=1e-9, atol=1e-9 * float(m2.abs().max()))
+    np.testing.assert_allclose(v1.numpy(), v2.numpy(), rtol=1e-9, atol=0)
+
+
+def test_export_data_parquet_and_bad_options(capsys, tmp_path):
+    pytest.importorskip("pyarrow")
+    from bayesense.tables import read_viscosity_training
+
+    for raw in ([], ["--raw"]):
+        rc, _, err = run(capsys, "viscosity", "export-data", "--out", str(tmp_path / "t.parquet"), "--points", "30", *raw)
+        assert rc == 0, err
+        rc, _, err = run(capsys, "viscosity", "export-data", "--out", str(tmp_path / "t.csv"), "--points", "30", *raw)
+        assert rc == 0, err
+        a, b = read_viscosity_training(tmp_path / "t.parquet"), read_viscosity_training(tmp_path / "t.csv")
+        assert a.form == b.form == ("raw" if raw else "features")
+        np.testing.assert_array_equal(a.features, b.features)
+        np.testing.assert_array_equal(a.groups, b.groups)
+    for args, needle in ((["--points", "10"], "points"), (["--out", str(tmp_path / "x.json")], ".csv or .parquet"),
+                         (["--out", str(tmp_path)], "folder")):
+        argv = ["viscosity", "export-data", "--out", str(tmp_path / "bad.csv"), *args]
+        rc, _, err = run(capsys, *argv)
+        assert_one_error_line(rc, err, needle)
+    assert not (tmp_path / "bad.csv").exists() and not (tmp_path / "x.json").exists()
+    assert not list(tmp_path.glob(".tmp-*"))
+
+
+def _feature_file_defects():
+    head = "log10_cst,frequency_hz,angle_deg," + ",".join(f"y{k}" for k in range(11))
+    good = "0.0,0.5,0.0," + ",".join(["0.09"] * 11)
+    return {
+        "empty": ("", "empty"),
+        "missing column": (head.replace(",y7", "") + "\n" + good.rsplit(",", 1)[0] + "\n", "'y7'"),
+        "text": (head + "\n" + good + "\n" + good.replace("0.5", "fast", 1) + "\n", "row 2 (line 3) column 'frequency_hz'"),
+        "NaN": (head + "\n" + good + "\n" + good[:-4] + "nan\n", "row 2 (line 3) column 'y10'"),
+    }
+
+
+@pytest.mark.parametrize("defect", ["empty", "missing column", "text", "NaN"])
+def test_train_on_malformed_feature_file(capsys, tmp_path, monkeypatch, defect):
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)
+    text, needle = _feature_file_defects()[defect]
+    bad = tmp_path / "bad.csv"
+    bad.write_text(text)
+    out = tmp_path / "out"
+    rc, _, err = run(capsys, "viscosity", "train", "--data", str(bad), "--out", str(out))
+    assert_one_error_line(rc, err, needle)
+    assert not out.exists()
+
+
+@pytest.mark.parametrize("defect", ["missing sample column", "text in a texel", "NaN texel", "wrong rate",
+                                    "angle changes within a sample", "theta changes within a sample", "too few frames"])
+def test_train_on_malformed_raw_file(capsys, tmp_path, monkeypatch, defect):
+    from test_tables import RAW_DEFECTS, raw_rows, raw_text
+
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)
+    breaker, needle = RAW_DEFECTS[defect]
+    bad = tmp_path / "bad.csv"
+    bad.write_text(raw_text(*breaker(*raw_rows(3)[:2])))
+    out = tmp_path / "out"
+    rc, _, err = run(capsys, "viscosity", "train", "--data", str(bad), "--out", str(out))
+    assert rc == 2
+    import re
+
+    assert len(err.splitlines()) == 1 and re.search(needle, err), err
+    assert not out.exists()
+
+
+def test_estimate_from_raw_observations_equals_the_feature_log(capsys, model_dir, tmp_path):
+    from bayesense.tables import read_viscosity_observations, write_csv
+    from test_tables import raw_rows, raw_text
+
+    header, rows, _, _ = raw_rows(3, frames=50, rate=25.0)  # 2 s at 25 Hz: the shortest recording allowed
+    raw = tmp_path / "raw.csv"
+    raw.write_text(raw_text(header, rows))
+    acts, y = read_viscosity_observations(raw, rate_hz=25.0)
+    cols = {"frequency_hz": acts[:, 0], "angle_deg": acts[:, 1], **{f"y{k}": y[:, k] for k in range(11)}}
+    feat = write_csv(tmp_path / "feat.csv", cols)
+    got, ref = tmp_path / "raw.json", tmp_path / "feat.json"
+    for path, js, extra in ((raw, got, ["--rate", "25"]), (feat, ref, [])):
+        rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(path), "--model", str(model_dir),
+                         "--json", str(js), *extra)
+        assert rc == 0, err
+    a, b = json.loads(got.read_text())["steps"], json.loads(ref.read_text())["steps"]
+    assert [(r["mean"], r["variance"]) for r in a] == [(r["mean"], r["variance"]) for r in b] and len(a) == 3
+    # at the default 30 Hz the time column disagrees: one line, and checked before the model is loaded
+    rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(raw), "--model", str(model_dir))
+    assert_one_error_line(rc, err, "row 2 (line 3) column 'time_s'")
+    rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(raw), "--rate", "4")
+    assert_one_error_line(rc, err, "frame rate")

@@ -202,3 +202,162 @@ def test_viscosity_observations_custom_columns(tmp_path):
                                          feature_prefix="feat")
     np.testing.assert_array_equal(act, np.column_stack([cols["f"], cols["phi"]]))
     assert y.shape == (4, 11)
+
+
+# ------------------------------------------------------------------------------------------------
+# viscosity tables, raw form (one row per frame) -- reference: features_from_texels on each sample
+# ------------------------------------------------------------------------------------------------
+RAW_HEADER = ["sample", "grasp_id", "log10_cst", "frequency_hz", "angle_deg", "time_s", "texel0", "texel1", "texel2"]
+
+
+def raw_rows(n_samples=3, frames=60, rate=30.0, seed=0):
+    """(header, rows of text cells, per-sample texels (T, 3), per-sample (θ, f, φ, grasp)) of a raw file."""
+    rng = np.random.default_rng(seed)
+    rows, texels, meta = [], [], []
+    for k in range(n_samples):
+        T = frames[k] if isinstance(frames, list | tuple) else frames
+        th, f, phi, g = [0.0, 2.0, 3.0][k % 3], rng.uniform(0.3, 1.1), rng.uniform(-25, 25), k // 2
+        t = np.arange(T) / rate
+        x = np.round(200 + rng.uniform(20, 60, 3) * np.sin(2 * np.pi * 2 * f * t[:, None] + rng.uniform(0, 6, 3))
+                     + 5 * rng.standard_normal((T, 3)))
+        texels.append(x)
+        meta.append((th, f, phi, g))
+        for i in range(T):
+            rows.append([f"s{k}", str(g), repr(th), repr(float(f)), repr(float(phi)), repr(float(t[i]))] + [repr(v) for v in x[i].tolist()])
+    return list(RAW_HEADER), rows, texels, meta
+
+
+def raw_text(header, rows):
+    return "\n".join(",".join(r) for r in [header, *rows]) + "\n"
+
+
+def test_raw_form_is_the_tactile_preprocessing_of_each_sample(tmp_path):
+    from bayesense.features.tactile import features_from_texels
+    from bayesense.tables import read_viscosity_samples
+
+    header, rows, texels, meta = raw_rows(4, frames=[60, 75, 150, 61], rate=25.0)
+    s = read_viscosity_samples(write(tmp_path, raw_text(header, rows)), rate_hz=25.0)
+    assert s.form == "raw" and s.rate_hz == 25.0
+    for k, x in enumerate(texels):
+        np.testing.assert_array_equal(s.features[k], features_from_texels(x, 25.0))  # the very function, bit for bit
+    np.testing.assert_array_equal(s.theta, [m[0] for m in meta])
+    np.testing.assert_array_equal(s.actions, [m[1:3] for m in meta])
+    np.testing.assert_array_equal(s.groups, [0, 0, 1, 1])
+    np.testing.assert_array_equal(s.first_row, [0, 60, 135, 285])
+    # the observation reader takes the same file (no θ needed) and a custom texel prefix / id column
+    header2 = ["step" if c == "sample" else c.replace("texel", "pad_") for c in header]
+    acts, y = read_viscosity_observations(write(tmp_path, raw_text(header2, rows), "o.csv"), rate_hz=25.0,
+                                          texel_prefix="pad_", sample_col="step")
+    np.testing.assert_array_equal(y, s.features)
+    np.testing.assert_array_equal(acts, s.actions)
+
+
+def test_raw_form_parquet_equals_csv(tmp_path):
+    pa = pytest.importorskip("pyarrow")
+    pq = pytest.importorskip("pyarrow.parquet")
+    from bayesense.tables import read_viscosity_samples
+
+    header, rows, _, _ = raw_rows(3)
+    ref = read_viscosity_samples(write(tmp_path, raw_text(header, rows)))
+    cols = {h: [r[j] for r in rows] for j, h in enumerate(header)}
+    tab = {h: (v if h == "sample" else np.array(v, dtype=float)) for h, v in cols.items()}
+    pq.write_table(pa.table(tab), tmp_path / "r.parquet")
+    got = read_viscosity_samples(tmp_path / "r.parquet")
+    for a in ("theta", "actions", "features", "groups"):
+        np.testing.assert_array_equal(getattr(got, a), getattr(ref, a))
+
+
+def test_form_detection(tmp_path):
+    from bayesense.tables import read_viscosity_samples
+
+    header, rows, _, _ = raw_rows(2)
+    both = write(tmp_path, raw_text(header + ["y0"], [r + ["0.1"] for r in rows]), "both.csv")
+    with pytest.raises(DataFileError, match="both feature columns.*--form"):
+        read_viscosity_samples(both)
+    assert read_viscosity_samples(both, form="raw").form == "raw"
+    with pytest.raises(DataFileError, match=r"neither the 11 feature columns y0..y10 \(one row per sample\) nor texel columns texel0"):
+        read_viscosity_samples(write(tmp_path, "log10_cst,frequency_hz,angle_deg\n0,0.5,0\n", "none.csv"))
+    with pytest.raises(ConfigError, match="form"):
+        read_viscosity_samples(both, form="bogus")
+    with pytest.raises(ConfigError, match="frame rate"):
+        read_viscosity_samples(both, rate_hz=5.0)  # Nyquist below the 2.9 Hz band edge
+
+
+def _mutate(rows, row, col, value):
+    rows = [list(r) for r in rows]
+    rows[row][RAW_HEADER.index(col)] = value
+    return rows
+
+
+# (how the good file is broken, what the one-line message must say)
+RAW_DEFECTS = {
+    "missing sample column": (lambda h, r: ([c for c in h if c != "sample"], [x[1:] for x in r]),
+                              r"missing column\(s\) 'sample'"),
+    "text in a texel": (lambda h, r: (h, _mutate(r, 4, "texel1", "abc")), r"row 5 \(line 6\) column 'texel1' holds 'abc'"),
+    "NaN texel": (lambda h, r: (h, _mutate(r, 70, "texel0", "nan")), r"row 71 \(line 72\) column 'texel0' is nan"),
+    "empty theta": (lambda h, r: (h, _mutate(r, 2, "log10_cst", "")), r"row 3 \(line 4\) column 'log10_cst' is empty"),
+    "wrong rate": (lambda h, r: (h, [x[:5] + [repr(i % 60 / 25.0)] + x[6:] for i, x in enumerate(r)]),
+                   r"row 2 \(line 3\) column 'time_s'.*25 Hz.*rate 30 Hz"),
+    "time jump": (lambda h, r: (h, _mutate(r, 99, "time_s", "1.5")), r"row 100 \(line 101\) column 'time_s'"),
+    "angle changes within a sample": (lambda h, r: (h, _mutate(r, 69, "angle_deg", "5.0")),
+                                      r"row 70 \(line 71\) column 'angle_deg' is 5.0 but sample 's1' started with"),
+    "theta changes within a sample": (lambda h, r: (h, _mutate(r, 130, "log10_cst", "1.0")),
+                                      r"row 131 \(line 132\) column 'log10_cst' is 1.0 but sample 's2'"),
+    "grasp changes within a sample": (lambda h, r: (h, _mutate(r, 1, "grasp_id", "7")), r"row 2 \(line 3\) column 'grasp_id'"),
+    "sample id reappears": (lambda h, r: (h, _mutate(r, 150, "sample", "s0")),
+                            r"row 151 \(line 152\) column 'sample': sample 's0' appears again"),
+    "too few frames": (lambda h, r: (h, r[:60] + r[80:]),
+                       r"sample 's1' \(row 61 \(line 62\) to row 100 \(line 101\)\) has 40 frame\(s\).*at least 60"),
+    "no varying texel": (lambda h, r: (h, [x[:6] + ["3.0"] * 3 if x[0] == "s2" else x for x in r]),
+                         r"sample 's2' \(row 121 \(line 122\) to row 180 \(line 181\)\), columns texel0..texel2: .*varying"),
+    "header only": (lambda h, r: (h, []), "no data rows"),
+}
+
+
+@pytest.mark.parametrize("defect", list(RAW_DEFECTS))
+def test_raw_form_defects_name_row_and_column(tmp_path, defect):
+    from bayesense.tables import read_viscosity_samples
+
+    header, rows, _, _ = raw_rows(3)
+    read_viscosity_samples(write(tmp_path, raw_text(header, rows), "good.csv"))  # the unbroken file is fine
+    breaker, needle = RAW_DEFECTS[defect]
+    h, r = breaker(header, rows)
+    with pytest.raises(DataFileError, match=needle) as e:
+        read_viscosity_samples(write(tmp_path, raw_text(h, r)))
+    assert "\n" not in str(e.value) and "t.csv" in str(e.value)
+
+
+def test_raw_training_needs_30_samples_and_grasp_ids_are_optional(tmp_path):
+    from bayesense.tables import read_viscosity_training
+
+    header, rows, _, _ = raw_rows(3)
+    with pytest.raises(DataFileError, match="3 samples; at least 30"):
+        read_viscosity_training(write(tmp_path, raw_text(header, rows)))
+    j = header.index("grasp_id")
+    header, rows, _, _ = raw_rows(30, frames=60)
+    s = read_viscosity_training(write(tmp_path, raw_text(header[:j] + header[j + 1:], [x[:j] + x[j + 1:] for x in rows])))
+    assert s.groups is None and s.features.shape == (30, 11)
+
+
+def test_feature_form_grasp_ids_and_int_cells(tmp_path):
+    from bayesense.tables import read_viscosity_training
+
+    rng = np.random.default_rng(4)
+    cols = _viscosity_cols(30, rng, theta=rng.choice([0.0, 2.0, 3.0], 30))
+    cols["grasp_id"] = np.repeat(np.array([5, 2, 9]), 10)  # integers are written as integers
+    path = write_csv(tmp_path / "g.csv", cols)
+    assert path.read_text().splitlines()[1].split(",")[-1] == "5"
+    s = read_viscosity_training(path)
+    np.testing.assert_array_equal(s.groups, np.repeat([0, 1, 2], 10))  # codes in order of first appearance
+    np.testing.assert_array_equal(s.features, np.column_stack([cols[f"y{k}"] for k in range(11)]))
+
+
+def test_write_table_parquet_round_trip(tmp_path):
+    pytest.importorskip("pyarrow")
+    from bayesense.tables import write_table
+
+    cols = {"a": np.random.default_rng(5).standard_normal(7), "n": np.arange(7)}
+    t = read_table(write_table(tmp_path / "x.parquet", cols))
+    np.testing.assert_array_equal(numeric_column(t, "a"), cols["a"])
+    np.testing.assert_array_equal(numeric_column(t, "n"), cols["n"])
+    assert not list(tmp_path.glob(".tmp-*"))

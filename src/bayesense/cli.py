@@ -60,14 +60,29 @@ def viscosity_train(
     theta_col: str = typer.Option("log10_cst", "--theta-col", help="Column of the hidden parameter (with --data)."),
     action_cols: str = typer.Option("frequency_hz,angle_deg", "--action-cols", help="Comma-separated action columns (with --data)."),
     feature_prefix: str = typer.Option("y", "--feature-prefix", help="Feature columns are PREFIX0..PREFIX10 (with --data)."),
+    form: str = typer.Option("auto", "--form", help="Form of --data: 'features' (one row per sample, PREFIX0..PREFIX10), "
+                             "'raw' (one row per frame: sample id + texel columns, run through the simulator's "
+                             "preprocessing), or 'auto' = by the columns present."),
+    texel_prefix: str = typer.Option("texel", "--texel-prefix", help="Raw form: texel columns are PREFIX<k> "
+                                     "(any number of them)."),
+    sample_col: str = typer.Option("sample", "--sample-col", help="Raw form: the column naming each frame's sample "
+                                   "(a sample's frames are consecutive rows)."),
+    group_col: str = typer.Option("grasp_id", "--group-col", help="Optional column of grasp ids: samples of one grasp "
+                                  "are held out together in the validation split (else rows one by one)."),
+    time_col: str = typer.Option("time_s", "--time-col", help="Raw form: optional frame-time column (s), checked "
+                                 "against --rate within each sample."),
+    rate: float = typer.Option(None, "--rate", help="Raw form: frame rate in Hz (default: the simulated sensor's, 30)."),
 ):
     """Collect training data on the simulated rig (or read --data) and fit the sparse-GP sensor model."""
     from .experiments import viscosity as V
     from .progress import progress_bar
 
+    columns = {"theta_col": theta_col, "action_cols": action_cols, "feature_prefix": feature_prefix, "form": form,
+               "texel_prefix": texel_prefix, "sample_col": sample_col, "group_col": group_col or None,
+               "time_col": time_col or None, "rate_hz": rate}
     with progress_bar("collect + fit", None, True) as adv:
-        res = V.train_sensor_model(seed=seed, n_points=points, kind=kind, data=data,
-                                   data_columns=(theta_col, action_cols, feature_prefix), progress=adv)
+        res = V.train_sensor_model(seed=seed, n_points=points, kind=kind, data=data, data_columns=columns,
+                                   progress=adv)
     path = V.save_sensor_model(res.model, out)
     table = Table(title="validation split (held out)")
     for c in ("kind", "NLL / output", "RMSE", "fit s", "chosen"):
@@ -76,6 +91,23 @@ def viscosity_train(
         table.add_row(k, f"{m['nll']:.4f}", f"{m['rmse']:.5f}", f"{m['seconds']:.1f}", "yes" if k == res.model.kind else "")
     console.print(table)
     console.print(f"sensor model ({res.model.kind}, U={res.model.params.num_support}) written to {path}")
+
+
+@viscosity_app.command("export-data")
+def viscosity_export_data(
+    out: Path = typer.Option(..., "--out", help="File to write (.csv, or .parquet with the 'data' extra)."),
+    raw: bool = typer.Option(False, "--raw", help="Write the raw form (one row per frame, texel0..texel53) instead "
+                             "of the feature form (one row per recording, y0..y10)."),
+    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig (paper: 5070)."),
+    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+):
+    """Write the simulated training set that `train --seed S --points N` uses, as a file for `train --data`."""
+    from .progress import progress_bar
+    from .tables import export_viscosity_training_data
+
+    with progress_bar("collect", points, True) as adv:
+        path = export_viscosity_training_data(out, n_points=points, seed=seed, raw=raw, progress=adv)
+    console.print(f"wrote {'raw' if raw else 'feature'} training data ({points} recordings) to {path}")
 
 
 @viscosity_app.command("estimate")
@@ -93,6 +125,8 @@ def viscosity_estimate(
     observations: Path = typer.Option(None, "--observations", help="Run the estimator over logged (action, "
                                       "observation) rows from a CSV/Parquet file instead of the simulated rig."),
     report: Path = typer.Option(None, "--report", help="Write an HTML report (index.html + figures) to this folder."),
+    rate: float = typer.Option(None, "--rate", help="Frame rate (Hz) of raw --observations (one row per frame with "
+                               "a 'sample' column per step and texel columns); default 30."),
 ):
     """One sequential estimation run: prints a live table (step, action, belief mean ± sd)."""
     from .experiments import viscosity as V
@@ -106,6 +140,10 @@ def viscosity_estimate(
         V.check_run_options(viscosity, strategy, steps, (prior_mean, prior_var))
     else:
         V._check_prior((prior_mean, prior_var))
+    if rate is not None:
+        from .tables import check_frame_rate
+
+        check_frame_rate(rate)
     gp = V.load_sensor_model(model, progress_console=err_console)
     table = Table(title=f"{strategy} estimation" + (f", true viscosity {viscosity:g} cSt" if viscosity else ""))
     for c in ("step", "f [Hz]", "φ [deg]", "log10 cSt", "± sd", "cSt", "select ms"):
@@ -117,7 +155,8 @@ def viscosity_estimate(
                       f"(≈{10 ** rec.mean:.3g} cSt)  select {rec.select_ms:.1f} ms")
 
     if observations is not None:
-        res = V.estimate_from_file(gp, observations, prior=(prior_mean, prior_var), on_step=on_step)
+        res = V.estimate_from_file(gp, observations, prior=(prior_mean, prior_var), on_step=on_step,
+                                   columns={"rate_hz": rate} if rate is not None else None)
     else:
         res = V.run_estimation(gp, viscosity, strategy=strategy, steps=steps, seed=seed,
                                prior=(prior_mean, prior_var), time_cap_s=time_cap_ms / 1e3, on_step=on_step)

@@ -8,8 +8,8 @@ CSV is read with the standard library (no extra dependency); Parquet needs ``pya
 from __future__ import annotations
 
 import csv
-import io
 import math
+import re
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -169,61 +169,416 @@ def check_rate(table: Table, rate_hz: float, time_col: str = "time_s", rel_tol: 
 # ------------------------------------------------------------------------------------------------
 # viscosity tables
 # ------------------------------------------------------------------------------------------------
+#
+# Two forms, told apart by their columns (or forced with ``form=``):
+#
+# * features — one row per sample: θ (``log10_cst`` or ``viscosity_cst``), the two action columns and
+#   the 11 feature columns ``y0..y10`` (the paper's normalized band powers);
+# * raw — one row per *frame*: a ``sample`` id, θ, the two actions, optional ``time_s`` and texel
+#   columns ``texel0..texelK`` (any K ≥ 0, any numbering); the rows of a sample are consecutive, in
+#   time order, at ``rate_hz``. Each sample's frames go through
+#   :func:`bayesense.features.tactile.features_from_texels`, the function the simulator's
+#   recordings go through.
+#
+# Both forms may carry a ``grasp_id`` column: samples recorded in one grasp are then held out
+# together in the validation split (as on the simulated rig), else rows are split one by one.
+DEFAULT_ACTION_COLS = "frequency_hz,angle_deg"
+FORMS = ("auto", "features", "raw")
+
+
 def feature_columns(prefix: str, n: int = N_VISCOSITY_FEATURES) -> list[str]:
     return [f"{prefix}{k}" for k in range(n)]
 
 
-def read_viscosity_training_table(path, theta_col: str = "log10_cst", action_cols: str = "frequency_hz,angle_deg",
-                                  feature_prefix: str = "y"):
-    """Training samples: θ (log10 cSt), two action columns and 11 feature columns ``PREFIX0..PREFIX10``.
+def texel_columns(table: Table, prefix: str) -> list[str]:
+    """The columns named ``PREFIX<integer>``, ordered by the integer."""
+    pat = re.compile(rf"{re.escape(prefix)}(\d+)")
+    found = [(int(m.group(1)), c) for c in table.columns if (m := pat.fullmatch(c))]
+    return [c for _, c in sorted(found)]
 
-    A column ``viscosity_cst`` may stand in for ``log10_cst`` (converted).
+
+@dataclass(frozen=True)
+class ViscositySamples:
+    """Samples of a viscosity file, in file order.
+
+    Attributes:
+        theta: (N,) log10 cSt, or None for an observation log.
+        actions: (N, 2) (f Hz, φ deg).
+        features: (N, 11) normalized band powers (computed from the frames for the raw form).
+        groups: (N,) int grasp codes (order of first appearance), or None without a grasp column.
+        form: "features" or "raw".
+        rate_hz: frame rate used for the raw form (None for the feature form).
+        first_row: (N,) 0-based data row where each sample starts.
     """
-    table = read_table(path)
+
+    theta: np.ndarray | None
+    actions: np.ndarray
+    features: np.ndarray
+    groups: np.ndarray | None
+    form: str
+    rate_hz: float | None
+    first_row: np.ndarray
+
+
+def _action_names(action_cols: str) -> list[str]:
     acols = [c.strip() for c in action_cols.split(",") if c.strip()]
     if len(acols) != 2:
         raise DataFileError(f"--action-cols must name 2 columns (frequency, angle); got {acols}")
-    fcols = feature_columns(feature_prefix)
+    return acols
+
+
+def _text_column(table: Table, name: str) -> list[str]:
+    """Column ``name`` as stripped text (ids); empty / null cells are errors naming the row."""
+    require_columns(table, [name])
+    if table.rows is not None:
+        j = table.columns.index(name)
+        vals = [r[j].strip() for r in table.rows]
+    else:
+        vals = ["" if v is None or (isinstance(v, float) and math.isnan(v)) else str(v) for v in table.arrays[name]]
+    for i, v in enumerate(vals):
+        if v == "":
+            raise DataFileError(f"{table.path}: {table.where(i)} column '{name}' is empty (an id is needed)")
+    return vals
+
+
+def _codes(ids: list[str]) -> np.ndarray:
+    seen: dict[str, int] = {}
+    return np.array([seen.setdefault(s, len(seen)) for s in ids], dtype=np.int64)
+
+
+def _numeric_block(table: Table, names: list[str]) -> np.ndarray:
+    """(rows, len(names)) float64; a fast path for CSV, and :func:`numeric_column`'s messages on failure."""
+    if table.rows is not None and names:
+        idx = [table.columns.index(n) for n in names]
+        try:
+            out = np.array([[r[j] for j in idx] for r in table.rows], dtype=np.float64)
+        except ValueError:
+            out = None
+        if out is not None and np.isfinite(out).all():
+            return out.reshape(len(table.rows), len(names))
+    return np.column_stack([numeric_column(table, n) for n in names])
+
+
+def _theta(table: Table, theta_col: str) -> np.ndarray:
     if theta_col not in table.columns and "viscosity_cst" in table.columns and theta_col == "log10_cst":
         cst = numeric_column(table, "viscosity_cst")
         bad = np.flatnonzero(cst <= 0)
         if bad.size:
-            raise DataFileError(f"{path}: {table.where(int(bad[0]))} column 'viscosity_cst' is {cst[bad[0]]}, must be > 0")
-        theta = np.log10(cst)
-    else:
-        require_columns(table, [theta_col], "the hidden parameter, log10 cSt")
-        theta = numeric_column(table, theta_col)
-    require_columns(table, acols + fcols, "actions and the 11 feature columns")
-    actions = np.column_stack([numeric_column(table, c) for c in acols])
-    feats = np.column_stack([numeric_column(table, c) for c in fcols])
-    if table.num_rows < 30:
-        raise DataFileError(f"{path}: {table.num_rows} rows; at least 30 training samples are needed")
-    return theta, actions, feats
+            raise DataFileError(f"{table.path}: {table.where(int(bad[0]))} column 'viscosity_cst' is {cst[bad[0]]}, "
+                                "must be > 0")
+        return np.log10(cst)
+    require_columns(table, [theta_col], "the hidden parameter, log10 cSt")
+    return numeric_column(table, theta_col)
 
 
-def read_viscosity_observations(path, action_cols: str = "frequency_hz,angle_deg", feature_prefix: str = "y"):
-    """Logged (action, observation) rows: two action columns and ``PREFIX0..PREFIX10``."""
+def _theta_name(table: Table, theta_col: str) -> str:
+    return "viscosity_cst" if (theta_col == "log10_cst" and theta_col not in table.columns
+                               and "viscosity_cst" in table.columns) else theta_col
+
+
+def _detect_form(table: Table, form: str, fcols: list[str], tcols: list[str], texel_prefix: str) -> str:
+    if form not in FORMS:
+        raise ConfigError(f"form must be one of {FORMS}, got {form!r}")
+    if form != "auto":
+        return form
+    has_f = any(c in table.columns for c in fcols)
+    if has_f and tcols:
+        raise DataFileError(f"{table.path}: has both feature columns ({fcols[0]}..{fcols[-1]}) and texel columns "
+                            f"({tcols[0]}, ...); say which form it is with --form features or --form raw")
+    if tcols:
+        return "raw"
+    if has_f:
+        return "features"
+    raise DataFileError(
+        f"{table.path}: found neither the 11 feature columns {fcols[0]}..{fcols[-1]} (one row per sample) nor "
+        f"texel columns {texel_prefix}0, {texel_prefix}1, ... (one row per frame); the file has "
+        f"{', '.join(repr(c) for c in table.columns)}")
+
+
+def _check_constant(table: Table, name: str, values, starts: np.ndarray, ends: np.ndarray, ids) -> None:
+    """Every row of a sample must repeat the sample's first value of column ``name``."""
+    v = np.asarray(values)
+    first = np.repeat(v[starts], ends - starts)
+    bad = np.flatnonzero(first != v)
+    if bad.size:
+        i = int(bad[0])
+        k = int(np.searchsorted(starts, i, side="right") - 1)
+        here, there = (x.item() if isinstance(x, np.generic) else x for x in (v[i], v[starts[k]]))
+        raise DataFileError(
+            f"{table.path}: {table.where(i)} column '{name}' is {here!r} but sample {ids[starts[k]]!r} started with "
+            f"{there!r} at {table.where(int(starts[k]))}; θ, the action and the grasp must be the same on "
+            "every frame of a sample")
+
+
+def _check_times(table: Table, t: np.ndarray, starts, ends, rate_hz: float, name: str, rel_tol: float = 0.02):
+    expected = 1.0 / rate_hz
+    dt = np.diff(t)
+    inside = np.ones(dt.size, dtype=bool)
+    inside[ends[:-1] - 1] = False  # the step from one sample's last frame to the next sample's first
+    bad = np.flatnonzero(inside & (np.abs(dt - expected) > rel_tol * expected))
+    if bad.size:
+        i = int(bad[0])
+        raise DataFileError(
+            f"{table.path}: {table.where(i + 1)} column '{name}': time step {dt[i]:.4g} s ({1 / dt[i]:.4g} Hz) does "
+            f"not match the rate {rate_hz:g} Hz (expected {expected:.4g} s between frames of a sample; give the "
+            "sensor's rate with --rate)")
+
+
+def check_frame_rate(rate_hz) -> float:
+    from .features.tactile import BAND_HZ
+
+    try:
+        r = float(rate_hz)
+    except (TypeError, ValueError):
+        r = float("nan")
+    if not (math.isfinite(r) and r > 2 * BAND_HZ[1]):
+        raise ConfigError(f"the frame rate must be a number > {2 * BAND_HZ[1]:g} Hz (Nyquist above the "
+                          f"{BAND_HZ[1]:g} Hz band edge), got {rate_hz!r}")
+    return r
+
+
+def _read_raw(table: Table, *, theta_col, acols, texel_prefix, sample_col, group_col, time_col, rate_hz):
+    from .errors import BayesenseError
+    from .features.tactile import MIN_DURATION_S, MIN_FRAMES, features_from_texels
+
+    path = table.path
+    tcols = texel_columns(table, texel_prefix)
+    if not tcols:
+        raise DataFileError(f"{path}: no texel columns {texel_prefix}0, {texel_prefix}1, ... (raw form); the file "
+                            f"has {', '.join(repr(c) for c in table.columns)}")
+    require_columns(table, [sample_col], "the sample id of each frame (raw form)")
+    ids = _text_column(table, sample_col)
+    R = len(ids)
+    change = np.flatnonzero([ids[i] != ids[i - 1] for i in range(1, R)]) + 1
+    starts = np.r_[0, change].astype(np.int64)
+    ends = np.r_[change, R].astype(np.int64)
+    seen: dict[str, int] = {}
+    for s in starts:
+        if ids[s] in seen:
+            raise DataFileError(
+                f"{path}: {table.where(int(s))} column '{sample_col}': sample {ids[s]!r} appears again after other "
+                f"samples (it started at {table.where(seen[ids[s]])}); the frames of a sample must be consecutive rows")
+        seen[ids[s]] = int(s)
+    theta = None
+    if theta_col is not None:
+        th_rows = _theta(table, theta_col)
+        _check_constant(table, _theta_name(table, theta_col), th_rows, starts, ends, ids)
+        theta = th_rows[starts]
+    act_rows = np.column_stack([numeric_column(table, c) for c in acols])
+    for j, c in enumerate(acols):
+        _check_constant(table, c, act_rows[:, j], starts, ends, ids)
+    groups = None
+    if group_col and group_col in table.columns:
+        g = _text_column(table, group_col)
+        _check_constant(table, group_col, np.array(g, dtype=object), starts, ends, ids)
+        groups = _codes([g[s] for s in starts])
+    if time_col and time_col in table.columns:
+        _check_times(table, numeric_column(table, time_col), starts, ends, rate_hz, time_col)
+    need = max(MIN_FRAMES, math.ceil(MIN_DURATION_S * rate_hz - 1e-9))
+    short = np.flatnonzero(ends - starts < need)
+    if short.size:
+        k = int(short[0])
+        n = int(ends[k] - starts[k])
+        raise DataFileError(
+            f"{path}: sample {ids[starts[k]]!r} ({table.where(int(starts[k]))} to {table.where(int(ends[k] - 1))}) has "
+            f"{n} frame(s) = {n / rate_hz:.3g} s at {rate_hz:g} Hz; the spectrum needs at least {need} frames "
+            f"({MIN_DURATION_S:g} s)")
+    texels = _numeric_block(table, tcols)  # (R, K)
+    feats = np.empty((starts.size, N_VISCOSITY_FEATURES))
+    for k, (a, b) in enumerate(zip(starts, ends, strict=True)):
+        # each sample on its own: its feature depends on its frames only, never on the rest of the file
+        try:
+            feats[k] = features_from_texels(texels[a:b], rate_hz)
+        except BayesenseError as exc:
+            why = re.sub(r"^recording\(s\) \[0\] have ", "", str(exc))  # the message names the sample instead
+            raise DataFileError(f"{path}: sample {ids[a]!r} ({table.where(int(a))} to {table.where(int(b - 1))}), "
+                                f"columns {tcols[0]}..{tcols[-1]}: {why}") from None
+    return ViscositySamples(theta, act_rows[starts], feats, groups, "raw", rate_hz, starts)
+
+
+def read_viscosity_samples(path, *, theta_col: str | None = "log10_cst", action_cols: str = DEFAULT_ACTION_COLS,
+                           feature_prefix: str = "y", texel_prefix: str = "texel", sample_col: str = "sample",
+                           group_col: str | None = "grasp_id", time_col: str | None = "time_s",
+                           rate_hz: float | None = None, form: str = "auto") -> ViscositySamples:
+    """Read a viscosity file in either form (see the comment above :data:`FORMS`).
+
+    Args:
+        path: CSV or Parquet file.
+        theta_col: column of θ = log10 cSt (``viscosity_cst`` in cSt may stand in for the default
+            ``log10_cst``); None for an observation log, which has no θ.
+        action_cols: "frequency column,angle column".
+        feature_prefix: feature form: columns ``PREFIX0..PREFIX10``.
+        texel_prefix, sample_col, time_col: raw form: texel columns ``PREFIX<k>``, the sample id,
+            the optional frame time (s) checked against ``rate_hz`` within each sample.
+        group_col: optional grasp id column (both forms); absent column = no groups.
+        rate_hz: raw form frame rate (default: the simulated sensor's, 30 Hz).
+        form: "auto" (by the columns present), "features" or "raw".
+
+    Raises:
+        DataFileError: naming the row (and file line) and column at fault.
+        ConfigError: an invalid option (form, rate).
+    """
+    from .sim.bottle import FRAME_RATE_HZ
+
+    rate = check_frame_rate(FRAME_RATE_HZ if rate_hz is None else rate_hz)
+    if form not in FORMS:
+        raise ConfigError(f"form must be one of {FORMS}, got {form!r}")
+    acols = _action_names(action_cols)
     table = read_table(path)
-    acols = [c.strip() for c in action_cols.split(",") if c.strip()]
     fcols = feature_columns(feature_prefix)
+    kind = _detect_form(table, form, fcols, texel_columns(table, texel_prefix), texel_prefix)
+    if kind == "raw":
+        return _read_raw(table, theta_col=theta_col, acols=acols, texel_prefix=texel_prefix, sample_col=sample_col,
+                         group_col=group_col, time_col=time_col, rate_hz=rate)
+    theta = _theta(table, theta_col) if theta_col is not None else None
     require_columns(table, acols + fcols, "actions and the 11 feature columns")
     actions = np.column_stack([numeric_column(table, c) for c in acols])
-    feats = np.column_stack([numeric_column(table, c) for c in fcols])
-    return actions, feats
+    feats = _numeric_block(table, fcols)
+    groups = _codes(_text_column(table, group_col)) if group_col and group_col in table.columns else None
+    return ViscositySamples(theta, actions, feats, groups, "features", None, np.arange(table.num_rows))
 
 
-def write_csv(path, columns: dict[str, np.ndarray]) -> Path:
-    """Write equal-length columns to a CSV (atomic)."""
-    from .report import atomic_write_text
+MIN_TRAINING_SAMPLES = 30
 
+
+def read_viscosity_training(path, **options) -> ViscositySamples:
+    """Training samples (either form, :func:`read_viscosity_samples` options); at least 30 samples."""
+    s = read_viscosity_samples(path, **options)
+    if s.theta is None:
+        raise ConfigError("training needs a θ column (theta_col)")
+    n = s.features.shape[0]
+    if n < MIN_TRAINING_SAMPLES:
+        unit = "samples" if s.form == "raw" else "rows"
+        raise DataFileError(f"{path}: {n} {unit}; at least {MIN_TRAINING_SAMPLES} training samples are needed")
+    return s
+
+
+def read_viscosity_training_table(path, theta_col: str = "log10_cst", action_cols: str = DEFAULT_ACTION_COLS,
+                                  feature_prefix: str = "y", **options):
+    """Training samples as ``(theta (N,), actions (N, 2), features (N, 11))`` (either form).
+
+    A column ``viscosity_cst`` may stand in for ``log10_cst`` (converted).
+    """
+    s = read_viscosity_training(path, theta_col=theta_col, action_cols=action_cols, feature_prefix=feature_prefix,
+                                **options)
+    return s.theta, s.actions, s.features
+
+
+def read_viscosity_observations(path, action_cols: str = DEFAULT_ACTION_COLS, feature_prefix: str = "y", **options):
+    """Logged (action, observation) steps as ``(actions (S, 2), features (S, 11))``.
+
+    Either form: one row per step with ``PREFIX0..PREFIX10``, or one row per frame with a
+    ``sample`` column naming the step (raw form; options of :func:`read_viscosity_samples`).
+    """
+    s = read_viscosity_samples(path, theta_col=None, action_cols=action_cols, feature_prefix=feature_prefix,
+                               **options)
+    return s.actions, s.features
+
+
+# ------------------------------------------------------------------------------------------------
+# writing
+# ------------------------------------------------------------------------------------------------
+def _as_cells(a: np.ndarray) -> list:
+    """Python values whose ``repr`` is the cell: ints for integer/bool columns, else float64 (exact)."""
+    if a.dtype.kind in "iub":
+        return a.astype(np.int64).tolist()
+    return a.astype(np.float64).tolist()
+
+
+def write_table(path, columns: dict[str, np.ndarray]) -> Path:
+    """Write equal-length columns to CSV or Parquet (by extension), atomically.
+
+    CSV cells are ``repr`` of float64 (round-trips exactly) or integers for integer columns.
+    """
+    import os
+    import tempfile
+
+    path = Path(path)
     names = list(columns)
     arrs = [np.asarray(columns[n]).reshape(-1) for n in names]
     n = {a.size for a in arrs}
     if len(n) != 1:
         raise DataFileError(f"columns have different lengths: { {k: a.size for k, a in zip(names, arrs, strict=True)} }")
-    buf = io.StringIO()
-    w = csv.writer(buf, lineterminator="\n")  # quotes column names holding commas or quotes
-    w.writerow(names)
-    for i in range(arrs[0].size):
-        w.writerow([repr(float(a[i])) for a in arrs])
-    return atomic_write_text(Path(path), buf.getvalue())
+    parquet = path.suffix.lower() in (".parquet", ".pq")
+    if parquet:
+        try:
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+        except ImportError as exc:
+            raise DataFileError(f"{path}: writing Parquet needs pyarrow (pip install 'bayesense[data]')") from exc
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
+    try:
+        if parquet:
+            os.close(fd)
+            pq.write_table(pa.table({k: a for k, a in zip(names, arrs, strict=True)}), tmp)
+        else:
+            with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+                csv.writer(f, lineterminator="\n").writerow(names)  # quotes names holding commas or quotes
+                for row in zip(*(_as_cells(a) for a in arrs), strict=True):
+                    f.write(",".join(map(repr, row)) + "\n")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return path
+
+
+def write_csv(path, columns: dict[str, np.ndarray]) -> Path:
+    """Write equal-length columns to a CSV (atomic); see :func:`write_table`."""
+    if Path(path).suffix.lower() in (".parquet", ".pq"):
+        raise DataFileError(f"{path}: write_csv writes CSV; use write_table for Parquet")
+    return write_table(path, columns)
+
+
+def viscosity_training_columns(data, *, raw: bool = False, frame_times=None) -> dict[str, np.ndarray]:
+    """The columns of a viscosity training file for simulated ``data`` (:class:`~bayesense.sim.bottle_data.TrainingData`).
+
+    Feature form: ``log10_cst, frequency_hz, angle_deg, grasp_id, y0..y10`` (one row per sample).
+    Raw form (needs ``data.texels``): ``sample, grasp_id, log10_cst, frequency_hz, angle_deg,
+    time_s, texel0..texelK`` (one row per frame; ``frame_times`` (T,) gives ``time_s``).
+    """
+    cols: dict[str, np.ndarray] = {}
+    N = data.theta.shape[0]
+    if not raw:
+        cols.update({"log10_cst": data.theta, "frequency_hz": data.actions[:, 0], "angle_deg": data.actions[:, 1],
+                     "grasp_id": data.grasp_id})
+        cols.update({f"y{k}": data.features[:, k] for k in range(data.features.shape[1])})
+        return cols
+    x = getattr(data, "texels", None)
+    if x is None:
+        raise ConfigError("the raw form needs the recordings: collect_training_data(..., keep_texels=True)")
+    _, T, K = x.shape
+    rep = lambda v: np.repeat(v, T)  # noqa: E731
+    cols.update({"sample": np.repeat(np.arange(N), T), "grasp_id": rep(data.grasp_id), "log10_cst": rep(data.theta),
+                 "frequency_hz": rep(data.actions[:, 0]), "angle_deg": rep(data.actions[:, 1])})
+    if frame_times is not None:
+        cols["time_s"] = np.tile(np.asarray(frame_times, dtype=np.float64), N)
+    flat = x.reshape(N * T, K)
+    cols.update({f"texel{k}": flat[:, k] for k in range(K)})
+    return cols
+
+
+def export_viscosity_training_data(out, *, n_points: int = 5070, seed: int = 0, raw: bool = False,
+                                   progress=None) -> Path:
+    """Record the simulated training set (as ``train_sensor_model(seed, n_points)`` does) and write it.
+
+    ``raw`` writes one row per frame with the rig's 54 simulated texels per recording (3×3 around each
+    of the 6 pads' contact centres; the other 432 texels read 0 and do not change the features).
+    CSV or Parquet by the extension of ``out``. Training from the file with ``--data`` gives the
+    model that training on the simulator with the same seed gives.
+    """
+    from .sim.bottle import BottleRig
+    from .sim.bottle_data import collect_training_data
+
+    out = Path(out)
+    if out.is_dir():
+        raise ConfigError(f"--out {out} is a folder; give a file name ending in .csv or .parquet")
+    if out.suffix.lower() not in (".csv", ".txt", ".parquet", ".pq"):
+        raise ConfigError(f"--out must end in .csv or .parquet, got {out}")
+    if not (isinstance(n_points, int | np.integer) and n_points >= MIN_TRAINING_SAMPLES):
+        raise ConfigError(f"--points must be at least {MIN_TRAINING_SAMPLES}, got {n_points}")
+    rig = BottleRig()
+    data = collect_training_data(n_points=n_points, seed=seed, progress=progress, rig=rig, keep_texels=raw)
+    return write_table(out, viscosity_training_columns(data, raw=raw, frame_times=rig.frame_times()))

@@ -107,10 +107,12 @@ def train_sensor_model(
     Args:
         seed: rig and split seed. n_points: recordings (paper: 5070).
         kind: "fitc", "vfe" or "auto" (fit both, keep the lower held-out NLL).
-        data: optional path of a user table (see :mod:`bayesense.tables`).
-        data_columns: ``(theta_col, "f_col,phi_col", feature_prefix)`` for ``data``.
+        data: optional path of a user table, feature or raw form (:mod:`bayesense.tables`).
+        data_columns: options of :func:`bayesense.tables.read_viscosity_samples` (a dict), or
+            ``(theta_col, "f_col,phi_col", feature_prefix)``, for ``data``.
         valid_fraction: held-out fraction used for early stopping and the comparison: whole grasp
-            sessions on the simulated rig (:func:`_validation_mask`), rows for a user table.
+            sessions on the simulated rig (:func:`_validation_mask`) and for a user table with a
+            ``grasp_id`` column, rows for a user table without one.
         progress: optional ``advance(n)`` callback.
 
     Choices within the paper's protocol (5070 recordings, 297 grid-initialized pseudo-inputs,
@@ -127,10 +129,12 @@ def train_sensor_model(
     if kind not in ("auto", "fitc", "vfe"):
         raise ConfigError(f"kind must be 'auto', 'fitc' or 'vfe'; got {kind!r}")
     if data is not None:
-        from ..tables import read_viscosity_training_table
+        from ..tables import read_viscosity_training
 
-        theta, actions, feats = read_viscosity_training_table(data, *(data_columns or ("log10_cst", "frequency_hz,angle_deg", "y")))
-        groups = None
+        opts = data_columns if isinstance(data_columns, dict) else dict(
+            zip(("theta_col", "action_cols", "feature_prefix"), data_columns or (), strict=False))
+        s = read_viscosity_training(data, **opts)
+        theta, actions, feats, groups = s.theta, s.actions, s.features, s.groups
         source = str(data)
     else:
         if n_points < 30:

@@ -53,6 +53,9 @@ class TrainingData:
         features: (N, 11) normalized band powers.
         grasp_id: (N,) index of the grasp session (for grouped validation splits).
         from_grid: (N,) True for the grid part, False for the random part.
+        texels: (N, T, K) the recordings the features came from (float32 counts of the K = 54
+            simulated texels, see :meth:`~bayesense.sim.bottle.BottleRig.simulate_compact`), or
+            None unless ``collect_training_data(..., keep_texels=True)``.
     """
 
     theta: np.ndarray
@@ -60,6 +63,7 @@ class TrainingData:
     features: np.ndarray
     grasp_id: np.ndarray
     from_grid: np.ndarray
+    texels: np.ndarray | None = None
 
     @property
     def inputs(self) -> np.ndarray:
@@ -80,7 +84,7 @@ def collect_training_data(n_points: int = 5070, seed: int | np.random.Generator 
                           grid_shape: tuple[int, int] = DEFAULT_GRID_SHAPE,
                           progress: Callable[[int], None] | None = None, *,
                           recordings_per_grasp: int = DEFAULT_RECORDINGS_PER_GRASP,
-                          rig: BottleRig | None = None) -> TrainingData:
+                          rig: BottleRig | None = None, keep_texels: bool = False) -> TrainingData:
     """Record the training set of paper 000 on the simulated rig (module docstring).
 
     Args:
@@ -91,6 +95,8 @@ def collect_training_data(n_points: int = 5070, seed: int | np.random.Generator 
         progress: optional ``advance(n)`` callback, called with the number of recordings done.
         recordings_per_grasp: recordings per grasp session.
         rig: the rig (default configuration if None).
+        keep_texels: also return the recordings (``TrainingData.texels``; 5070 recordings hold
+            ≈165 MB), e.g. to export the raw form; the draws and features are the same either way.
 
     Returns:
         :class:`TrainingData`, rows grouped by liquid.
@@ -111,7 +117,7 @@ def collect_training_data(n_points: int = 5070, seed: int | np.random.Generator 
     grid = action_grid(tuple(int(v) for v in grid_shape))
     reps = math.ceil(n_grid / len(grid))
     (flo, fhi), (alo, ahi) = ACTION_BOX
-    thetas, actions, feats, gids, from_grid = [], [], [], [], []
+    thetas, actions, feats, gids, from_grid, texels = [], [], [], [], [], []
     gid_base = 0
     for liq in liqs:
         grid_part = np.tile(grid, (reps, 1))[:n_grid]
@@ -127,6 +133,8 @@ def collect_training_data(n_points: int = 5070, seed: int | np.random.Generator 
             counts, _ = rig.simulate_compact([liq] * (hi - lo), acts[lo:hi, 0], acts[lo:hi, 1], rng,
                                              recordings_per_grasp=recordings_per_grasp)
             y[lo:hi] = features_from_texels(counts, rig.config.frame_rate_hz)
+            if keep_texels:
+                texels.append(counts)
             if progress is not None:
                 progress(hi - lo)
         thetas.append(np.full(per, liq.theta))
@@ -136,7 +144,8 @@ def collect_training_data(n_points: int = 5070, seed: int | np.random.Generator 
         gid_base += -(-per // recordings_per_grasp)
         from_grid.append(is_grid)
     return TrainingData(theta=np.concatenate(thetas), actions=np.vstack(actions), features=np.vstack(feats),
-                        grasp_id=np.concatenate(gids), from_grid=np.concatenate(from_grid))
+                        grasp_id=np.concatenate(gids), from_grid=np.concatenate(from_grid),
+                        texels=np.concatenate(texels) if keep_texels else None)
 
 
 @dataclass(frozen=True)
