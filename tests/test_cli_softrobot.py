@@ -6,8 +6,11 @@ benchmark on the models shipped with the package.
 
 from __future__ import annotations
 
+import base64
 import json
+import re
 
+import numpy as np
 import pytest
 
 from bayesense.cli import main
@@ -32,10 +35,25 @@ def _err_lines(capsys):
     return [ln for ln in capsys.readouterr().err.splitlines() if ln.strip()]
 
 
+def _check_report(folder, figures, words):
+    """index.html embeds every figure byte for byte (and keeps a copy beside it), holds the results
+    table, the configuration with the seed, and the versions."""
+    html = (folder / "index.html").read_text(encoding="utf-8")
+    embedded = [base64.b64decode(m) for m in re.findall(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"', html)]
+    assert embedded == [(folder / f).read_bytes() for f in figures]
+    for w in [*words, "<table>", "Configuration", "&quot;seed", "Versions", "torch"]:
+        assert w in html, w
+
+
+DATA_OPTS = ["--data", "--rate", "--pressure-col", "--angle-col", "--sensor-col", "--time-col"]
+
+
 @pytest.mark.parametrize("cmd, words", [
-    ("train", ["--out", "--seed", "--quick"]),
-    ("filter", ["--pressure-csv", "--offset-kpa", "--method", "--model", "--json", "--seed"]),
-    ("benchmark", ["--seeds", "--out", "--quick", "--model", "--seed"]),
+    ("train", ["--out", "--seed", "--quick", "--valid-fraction", *DATA_OPTS]),
+    ("filter", ["--pressure-csv", "--offset-kpa", "--method", "--model", "--json", "--csv", "--report", "--seed",
+                *DATA_OPTS]),
+    ("benchmark", ["--seeds", "--out", "--quick", "--model", "--seed", "--report"]),
+    ("export-data", ["--out", "--signal", "--angle", "--seed"]),
 ])
 def test_help_explains_every_option(cmd, words, capsys):
     assert main(["softrobot", cmd, "--help"]) == 0
@@ -94,8 +112,10 @@ def test_filter_json_schema(model_dir, tmp_path):
     p.write_text("pressure_kpa\n" + "".join(f"{30 + 25 * ((i % 50) / 50):.3f}\n" for i in range(120)))
     out = tmp_path / "f.json"
     rc = main(["softrobot", "filter", "--model", str(model_dir), "--pressure-csv", str(p), "--offset-kpa", "3",
-               "--method", "polyfit", "--method", "gpr-ekf,vai-pf", "--json", str(out), "--seed", "2"])
+               "--method", "polyfit", "--method", "gpr-ekf,vai-pf", "--json", str(out), "--seed", "2",
+               "--report", str(tmp_path / "rep")])
     assert rc == 0
+    _check_report(tmp_path / "rep", ["fig8_data.png", "fig10_estimates.png"], ["chirp nRMSE %", "gpr-ekf"])
     res = json.loads(out.read_text())
     assert set(res["methods"]) == {"polyfit", "gpr-ekf", "vai-pf"}
     for name, r in res["methods"].items():
@@ -108,7 +128,10 @@ def test_filter_json_schema(model_dir, tmp_path):
 
 def test_benchmark_quick_json_schema(model_dir, tmp_path):
     out = tmp_path / "bench"
-    assert main(["softrobot", "benchmark", "--quick", "--model", str(model_dir), "--out", str(out)]) == 0
+    assert main(["softrobot", "benchmark", "--quick", "--model", str(model_dir), "--out", str(out),
+                 "--report", str(tmp_path / "rep")]) == 0
+    _check_report(tmp_path / "rep", ["fig8_data.png", "fig10_estimates.png", "fig12_particles.png"],
+                  ["Table I", "test3 nRMSE %", "vai-pf", "Random sequences", "&quot;seeds&quot;"])
     res = json.loads((out / "softrobot.json").read_text())
     assert set(res["methods"]) == set(S.METHODS)
     for r in res["methods"].values():
@@ -132,3 +155,148 @@ def test_benchmark_quick_with_the_shipped_models(tmp_path, capsys):
         for b in ("polyfit", "gpr-dbn"):
             for t in TESTS:
                 assert res["methods"][d]["nrmse_pct"][t]["mean"] < res["methods"][b]["nrmse_pct"][t]["mean"]
+
+
+# ------------------------------------------------------------------------------------------------
+# your own data: export, train --data, filter --data
+# ------------------------------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def logs(tmp_path_factory):
+    d = tmp_path_factory.mktemp("sr_cli_logs")
+    assert main(["softrobot", "export-data", "--out", str(d / "train.csv"), "--seed", "1"]) == 0
+    assert main(["softrobot", "export-data", "--out", str(d / "test1.csv"), "--signal", "test1", "--angle", "truth",
+                 "--seed", "3"]) == 0
+    return d
+
+
+def test_train_from_an_exported_csv_equals_training_on_the_rig(logs, model_dir, tmp_path, capsys):
+    out = tmp_path / "mine"
+    assert main(["softrobot", "train", "--data", str(logs / "train.csv"), "--quick", "--out", str(out), "--seed", "1"]) == 0
+    assert "last 5600 rows" in capsys.readouterr().out
+    rig, mine = (json.loads((d / S.MANIFEST).read_text())["info"] for d in (model_dir, out))
+    for name, v in rig["gp_validation"].items():  # same seed, same bits: the same held-out accuracy
+        a, b = v["sparse"], mine["gp_validation"][name]["sparse"]
+        assert (a["rmse"], a["nll"]) == (b["rmse"], b["nll"]), name
+    assert rig["baseline_validation"] == mine["baseline_validation"]
+    assert mine["data"]["path"] == str(logs / "train.csv") and mine["sample_rate_hz"] == 25.0
+
+
+def test_filter_data_equals_filtering_the_simulated_signal(logs, model_dir, tmp_path):
+    js, cs, rep = tmp_path / "f.json", tmp_path / "f.csv", tmp_path / "rep"
+    methods = "polyfit,gpr-ekf,vai-pf"
+    assert main(["softrobot", "filter", "--data", str(logs / "test1.csv"), "--model", str(model_dir), "--method",
+                 methods, "--seed", "3", "--json", str(js), "--csv", str(cs), "--report", str(rep)]) == 0
+    res = json.loads(js.read_text())
+    # `softrobot filter --seed 3` on the rig: test1 is its first signal (rig seed [3, 0], PF stream 3000)
+    models = S.load_models(model_dir)
+    ev = S.evaluate(models, {"test1": (S.test_signals()["test1"], 0.0)}, methods.split(","), [3], keep=True)
+    from bayesense.tables import numeric_column, read_table
+
+    table = read_table(cs)
+    for m, r in res["methods"].items():
+        ref = ev["results"][m]["test1"][0]
+        assert r["nrmse_pct"] == ref.nrmse_pct and r["coverage_95"] == ref.coverage_95
+        np.testing.assert_array_equal(r["mean_deg"], ref.estimate.mean)
+        np.testing.assert_array_equal(numeric_column(table, f"{m}_mean_deg"), ref.estimate.mean)
+        if ref.estimate.var is not None:
+            np.testing.assert_array_equal(numeric_column(table, f"{m}_var_deg2"), ref.estimate.var)
+    assert res["data"]["rows"] == 1200 and res["data"]["reference"] == "angle column"
+    _check_report(rep, ["log_inputs.png", "log_estimates.png"], ["nRMSE %", "final sd [deg]", "vai-pf"])
+
+
+def test_filter_data_without_an_angle_column(model_dir, tmp_path, capsys):
+    p = tmp_path / "mine.csv"  # custom column names, 50 rows, no angle
+    p.write_text("t,p,v\n" + "".join(f"{0.04 * i!r},{20 + 10 * np.sin(i / 8):.4f},0.0255\n" for i in range(50)))
+    js = tmp_path / "f.json"
+    assert main(["softrobot", "filter", "--data", str(p), "--pressure-col", "p", "--sensor-col", "v", "--time-col", "t",
+                 "--model", str(model_dir), "--method", "gpr-ekf", "--json", str(js)]) == 0
+    assert "estimates only" in capsys.readouterr().out.replace("\n", " ")
+    r = json.loads(js.read_text())["methods"]["gpr-ekf"]
+    assert r["nrmse_pct"] is None and r["coverage_95"] is None and len(r["mean_deg"]) == len(r["var_deg2"]) == 50
+
+
+def _rows(n=1200, bad=None):
+    """A log with the default columns (time_s, pressure_kpa, sensor_v, angle_deg); ``bad``: {(row, col): text}."""
+    rows = [[repr(0.04 * i), f"{30 + 20 * np.sin(i / 30):.3f}", "0.0251", f"{20 + 15 * np.sin(i / 30):.3f}"]
+            for i in range(n)]
+    for (r, c), v in (bad or {}).items():
+        rows[r][c] = v
+    return "time_s,pressure_kpa,sensor_v,angle_deg\n" + "".join(",".join(r) + "\n" for r in rows)
+
+
+BAD_LOGS = {  # name: (file text, words the one line must hold)
+    "missing_column": ("time_s,pressure_kpa,angle_deg\n0,1,2\n", ["missing column", "'sensor_v'"]),
+    "text_in_numeric": (_rows(bad={(41, 2): "high"}), ["row 42 (line 43)", "'sensor_v'", "'high'"]),
+    "nan_row": (_rows(bad={(99, 1): "nan", (99, 2): "nan", (99, 3): "nan"}), ["row 100 (line 101)", "'pressure_kpa'", "nan"]),
+    "empty_cell": (_rows(bad={(7, 3): ""}), ["row 8 (line 9)", "'angle_deg'", "empty"]),
+    "wrong_rate": (_rows(bad={(500, 0): repr(0.04 * 500 + 0.02)}), ["row 501 (line 502)", "'time_s'", "25 Hz"]),
+    "empty": ("", ["empty"]),
+    "header_only": ("time_s,pressure_kpa,sensor_v,angle_deg\n", ["no data rows"]),
+    "too_few_rows": (_rows(n=8), ["8 rows", "at least"]),
+}
+
+
+def _assert_refused(rc, capsys, words, out_dir):
+    lines = _err_lines(capsys)
+    assert rc == 2
+    assert len(lines) == 1 and lines[0].startswith("error:"), lines
+    for w in words:
+        assert w in lines[0], (w, lines[0])
+    assert list(out_dir.iterdir()) == [], "nothing may be left in the output folder"
+
+
+@pytest.mark.parametrize("case", sorted(BAD_LOGS))
+def test_train_refuses_a_malformed_log_in_one_line(case, tmp_path, capsys):
+    text, words = BAD_LOGS[case]
+    p = tmp_path / "log.csv"
+    p.write_text(text)
+    out = tmp_path / "out"
+    out.mkdir()
+    if case == "too_few_rows":
+        words = ["8 rows", "at least 1000"]
+    rc = main(["softrobot", "train", "--data", str(p), "--quick", "--out", str(out / "models")])
+    _assert_refused(rc, capsys, words, out)
+
+
+@pytest.mark.parametrize("case", sorted(BAD_LOGS))
+def test_filter_refuses_a_malformed_log_in_one_line(case, model_dir, tmp_path, capsys):
+    text, words = BAD_LOGS[case]
+    p = tmp_path / "log.csv"
+    p.write_text(text)
+    out = tmp_path / "out"
+    out.mkdir()
+    rc = main(["softrobot", "filter", "--data", str(p), "--angle-col", "angle_deg", "--model", str(model_dir),
+               "--method", "polyfit", "--json", str(out / "f.json"), "--csv", str(out / "f.csv"),
+               "--report", str(out / "rep")])
+    _assert_refused(rc, capsys, words, out)
+
+
+@pytest.mark.parametrize("args, words", [
+    (["--pressure-csv", "x.csv"], ["not both"]),
+    (["--offset-kpa", "2"], ["--offset-kpa"]),
+    (["--rate", "50"], ["50 Hz", "25 Hz"]),
+    (["--rate", "0"], ["rate"]),
+])
+def test_filter_data_refuses_bad_options_in_one_line(args, words, logs, model_dir, tmp_path, capsys):
+    out = tmp_path / "out"
+    out.mkdir()
+    rc = main(["softrobot", "filter", "--data", str(logs / "test1.csv"), "--time-col", "none", "--model",
+               str(model_dir), "--method", "polyfit", "--json", str(out / "f.json"), *args])
+    _assert_refused(rc, capsys, words, out)
+
+
+@pytest.mark.parametrize("cmd", [["train", "--rate", "30"], ["train", "--valid-fraction", "0.3"],
+                                 ["filter", "--pressure-col", "p"], ["filter", "--csv", "x.csv"]])
+def test_data_options_without_data_are_refused(cmd, model_dir, capsys):
+    rc = main(["softrobot", *cmd, "--model", str(model_dir)] if cmd[0] == "filter" else ["softrobot", *cmd])
+    lines = _err_lines(capsys)
+    assert rc == 2 and len(lines) == 1 and "--data" in lines[0], lines
+
+
+def test_filter_data_refuses_pressures_outside_the_trained_range(model_dir, tmp_path, capsys):
+    p = tmp_path / "high.csv"
+    p.write_text(_rows(n=40, bad={(12, 1): "80"}))
+    out = tmp_path / "out"
+    out.mkdir()
+    rc = main(["softrobot", "filter", "--data", str(p), "--model", str(model_dir), "--json", str(out / "f.json")])
+    _assert_refused(rc, capsys, ["row 13 (line 14)", "'pressure_kpa'", "80 kPa", "trained range"], out)

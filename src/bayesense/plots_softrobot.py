@@ -76,43 +76,89 @@ def fig8_data(signals: dict, runs: dict, path: Path, seed: int = 0) -> str:
 
 def fig10_estimates(ev: dict, names, path: Path) -> str:
     """Fig. 10: each method's estimated angle against the truth over the tests, and its hysteresis curve."""
-    plt = _plt()
     results, runs = ev["results"], ev["runs"]
-    methods = list(results)
     lengths = [runs[n][0].pressure_kpa.size for n in names]
-    t = np.arange(sum(lengths)) * DT_S
-    truth = _concat(runs, names, lambda r: r.truth.angle_deg)
-    nominal = _concat(runs, names, lambda r: r.pressure_kpa)
-    fig, axes = plt.subplots(len(methods), 2, figsize=(12, 2.1 * len(methods) + 0.5),
-                             gridspec_kw={"width_ratios": [3.2, 1]}, constrained_layout=True, squeeze=False)
-    for i, m in enumerate(methods):
+    rows = []
+    for m in results:
         ests = [results[m][n][0].estimate for n in names]
-        mean = np.concatenate([e.mean for e in ests])
         var = None if ests[0].var is None else np.concatenate([e.var for e in ests])
+        nr = ", ".join(f"{n} {results[m][n][0].nrmse_pct:.2f}%" for n in names)
+        rows.append((m, np.concatenate([e.mean for e in ests]), var, f"{METHOD_LABELS.get(m, m)} — nRMSE {nr}"))
+    return _estimate_rows(np.arange(sum(lengths)) * DT_S, _concat(runs, names, lambda r: r.pressure_kpa),
+                          _concat(runs, names, lambda r: r.truth.angle_deg), "true angle", rows, path,
+                          boundaries=(lengths, names))
+
+
+def _estimate_rows(t, nominal, reference, ref_label: str, rows, path: Path, boundaries=None) -> str:
+    """One row per method: the estimate (± 95 %) against a reference over time, and angle vs nominal pressure.
+
+    ``rows``: ``[(method, mean (T,), var (T,) or None, title)]``; ``reference`` ``(T,)`` or ``None``.
+    """
+    plt = _plt()
+    fig, axes = plt.subplots(len(rows), 2, figsize=(12, 2.1 * len(rows) + 0.5),
+                             gridspec_kw={"width_ratios": [3.2, 1]}, constrained_layout=True, squeeze=False)
+    for i, (m, mean, var, title) in enumerate(rows):
         col = METHOD_COLORS.get(m, "tab:red")
         ax = axes[i, 0]
-        ax.plot(t, truth, color="k", lw=0.8, label="true angle")
+        if reference is not None:
+            ax.plot(t, reference, color="k", lw=0.8, label=ref_label)
         if var is not None:
             sd = np.sqrt(np.maximum(var, 0))
             ax.fill_between(t, mean - 1.96 * sd, mean + 1.96 * sd, color=col, alpha=0.25, lw=0, label="95 % interval")
         ax.plot(t, mean, color=col, lw=0.8, label="estimate")
-        nr = ", ".join(f"{n} {results[m][n][0].nrmse_pct:.2f}%" for n in names)
-        ax.set_title(f"{METHOD_LABELS.get(m, m)} — nRMSE {nr}", fontsize=9)
+        ax.set_title(title, fontsize=9)
         ax.set_ylabel("angle x [deg]")
-        _boundaries(ax, lengths, names)
+        if boundaries is not None:
+            _boundaries(ax, *boundaries)
         ax.grid(alpha=0.3)
         if i == 0:
             ax.legend(fontsize=7, loc="upper right", ncol=3)
         ax = axes[i, 1]
-        ax.plot(nominal, truth, color="k", lw=0.5, label="true")
+        if reference is not None:
+            ax.plot(nominal, reference, color="k", lw=0.5, label=ref_label)
         ax.plot(nominal, mean, color=col, lw=0.5, label="estimate")
         ax.set_ylabel("angle x [deg]")
         ax.grid(alpha=0.3)
         if i == 0:
             ax.set_title("hysteresis: angle vs nominal input", fontsize=9)
             ax.legend(fontsize=7)
-    axes[-1, 0].set_xlabel("time [s]")
-    axes[-1, 1].set_xlabel("nominal pressure u [kPa]")
+    for ax in axes[:, 0]:
+        ax.set_xlabel("time [s]")
+    for ax in axes[:, 1]:
+        ax.set_xlabel("nominal pressure u [kPa]")
+    return _save(fig, path)
+
+
+def log_estimates(res, path: Path) -> str:
+    """Each method's estimate on a user's log (:class:`~bayesense.experiments.softrobot.LogFilterResult`),
+    against the log's angle column when it has one."""
+    rec = res.record
+    rows = []
+    for m, e in res.estimates.items():
+        nr = res.metrics[m]["nrmse_pct"]
+        rows.append((m, e.mean, e.var, METHOD_LABELS.get(m, m) + ("" if nr is None else f" — nRMSE {nr:.2f}%")))
+    return _estimate_rows(rec.time_s, rec.pressure_kpa, rec.camera_deg, "logged angle", rows, path)
+
+
+def log_inputs(record, path: Path) -> str:
+    """A log's columns over time: nominal pressure [kPa], sensor voltage [mV] and, if present, the angle [deg]."""
+    plt = _plt()
+    n = 2 if record.camera_deg is None else 3
+    fig, axes = plt.subplots(n, 1, figsize=(10, 2.2 * n + 0.4), constrained_layout=True)
+    t = record.time_s
+    axes[0].plot(t, record.pressure_kpa, color="tab:red", lw=0.8)
+    axes[0].set_ylabel("pressure u [kPa]")
+    axes[0].set_title("nominal pressure (given to the estimators)", fontsize=9)
+    axes[1].plot(t, np.asarray(record.sensor_v) * 1e3, color="tab:orange", lw=0.8)
+    axes[1].set_ylabel("sensor y [mV]")
+    axes[1].set_title("sensor voltage", fontsize=9)
+    if n == 3:
+        axes[2].plot(t, record.camera_deg, color="k", lw=0.8)
+        axes[2].set_ylabel("angle x [deg]")
+        axes[2].set_title("logged angle (the reference of the scores; never given to the estimators)", fontsize=9)
+    for a in axes:
+        a.grid(alpha=0.3)
+        a.set_xlabel("time [s]")
     return _save(fig, path)
 
 

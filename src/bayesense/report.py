@@ -205,3 +205,125 @@ def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
         Section("Figures", images=[(captions.get(k, k), fig_dir / v) for k, v in figs.items()]),
     ]
     return write_report(out_dir, "bayesense — viscosity benchmark", sections, result["config"])
+
+
+# ------------------------------------------------------------------------------------------------
+# soft robot (paper 001)
+# ------------------------------------------------------------------------------------------------
+_SOFTROBOT_INTRO = ("Bending angle x [deg] of a PneuNet soft actuator estimated from the nominal pressure u [kPa] "
+                    "and a hysteretic eGaIn strain sensor y [V] (paper 001). nRMSE (paper Eq. 32) is the RMS error "
+                    "as a share of the reference's range; coverage is the fraction of steps whose 95 % interval "
+                    "holds the reference; step ms is the median time of one streaming step on one thread.")
+
+
+def _cov(v):
+    return "—" if v is None else v
+
+
+def softrobot_filter_report(out_dir, ev: dict, signals: dict, payload: dict, config: dict) -> Path:
+    """Report of ``softrobot filter`` on the simulated rig: scores per signal, Fig. 8 and Fig. 10.
+
+    ``ev``: :func:`~bayesense.experiments.softrobot.evaluate` with ``keep=True``; ``payload``:
+    :func:`~bayesense.experiments.softrobot.filter_payload`.
+    """
+    from .plots_softrobot import fig8_data, fig10_estimates
+
+    names = list(signals)
+    rows = [[m, *[r["per_signal"][s]["nrmse_pct"] for s in names], _cov(r["coverage_95"]), r["step_ms_median"]]
+            for m, r in payload["methods"].items()]
+    sig_rows = [[k, v["samples"], v["samples"] / 25.0, v["offset_kpa"]] for k, v in payload["signals"].items()]
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        fig8_data(signals, ev["runs"], tmp / "fig8_data.png", seed=int(payload["seed"]))
+        fig10_estimates(ev, names, tmp / "fig10_estimates.png")
+        sections = [
+            Section("Signals", "The simulated rig runs each nominal pressure sequence with its hidden regulator "
+                    "offset; the estimators are told the nominal pressure only.",
+                    table=(["signal", "samples", "duration [s]", "hidden offset [kPa]"], sig_rows),
+                    images=[("Fig. 8: training input (one epoch), test inputs nominal vs actual [kPa], angle [deg] "
+                             "and sensor [mV] over time [s]", tmp / "fig8_data.png")]),
+            Section("Results", _SOFTROBOT_INTRO,
+                    table=(["method", *[f"{s} nRMSE %" for s in names], "coverage 95%", "step ms"], rows),
+                    images=[("Fig. 10: estimated angle [deg] (95 % interval shaded) against the true angle over "
+                             "time [s], and against the nominal pressure [kPa]", tmp / "fig10_estimates.png")]),
+        ]
+        return write_report(out_dir, "bayesense — soft-robot angle estimation (simulated rig)", sections, config)
+
+
+def softrobot_log_report(out_dir, res, payload: dict, config: dict) -> Path:
+    """Report of ``softrobot filter --data``: the log, the scores against its angle column (if any), the
+    per-method estimates. ``res``: :class:`~bayesense.experiments.softrobot.LogFilterResult`."""
+    from .plots_softrobot import log_estimates, log_inputs
+
+    rec = res.record
+    scored = rec.camera_deg is not None
+    rows = []
+    for m, r in payload["methods"].items():
+        e = res.estimates[m]
+        final_sd = "—" if e.var is None else float(e.var[-1]) ** 0.5
+        rows.append([m, "—" if r["nrmse_pct"] is None else r["nrmse_pct"], _cov(r["coverage_95"]),
+                     r["step_ms_median"], float(e.mean[-1]), final_sd])
+    text = (f"{payload['data']['path']}: {len(rec)} rows at {rec.rate_hz:g} Hz ({len(rec) / rec.rate_hz:g} s). "
+            + ("The angle column is the reference of the scores; the estimators never see it."
+               if scored else "No angle column: estimates only, no scores."))
+    with tempfile.TemporaryDirectory() as tmp:
+        tmp = Path(tmp)
+        log_inputs(rec, tmp / "log_inputs.png")
+        log_estimates(res, tmp / "log_estimates.png")
+        sections = [
+            Section("Log", text, images=[("The log's columns over time [s]: nominal pressure [kPa], sensor [mV]"
+                                          + (", angle [deg]" if scored else ""), tmp / "log_inputs.png")]),
+            Section("Results", _SOFTROBOT_INTRO,
+                    table=(["method", "nRMSE %", "coverage 95%", "step ms", "final mean [deg]", "final sd [deg]"], rows),
+                    images=[("Estimated angle [deg] (95 % interval shaded)" + (" against the logged angle" if scored else "")
+                             + " over time [s], and against the nominal pressure [kPa]", tmp / "log_estimates.png")]),
+        ]
+        return write_report(out_dir, "bayesense — soft-robot angle estimation (your log)", sections, config)
+
+
+def softrobot_benchmark_report(out_dir, result: dict, fig_dir, config: dict | None = None) -> Path:
+    """Report of ``softrobot benchmark``: Table I beside the paper's values, robustness runs, checks, figures.
+
+    ``fig_dir``: where :func:`~bayesense.experiments.softrobot.run_benchmark` wrote the figures;
+    ``config``: added to the benchmark's own configuration (e.g. the model folder).
+    """
+    from .experiments.softrobot import PAPER_STEP_MS, PAPER_TABLE
+
+    fig_dir = Path(fig_dir)
+    tests = ["test1", "test2", "test3", "overall"]
+    rows = []
+    for m, r in result["methods"].items():
+        row = [m]
+        for t in tests:
+            v = r["nrmse_pct"][t]
+            p = PAPER_TABLE.get(m, {}).get(t)
+            row += [f"{v['mean']:.2f} ({v['std']:.2f})", "—" if p is None else f"{p[0]:.2f} ({p[1]:.2f})"]
+        c = r.get("coverage_95")
+        row += [r["step_ms_median"], PAPER_STEP_MS.get(m, "—"), "—" if not c else c["overall"]]
+        rows.append(row)
+    header = ["method", *[h for t in tests for h in (f"{t} nRMSE %", "paper")], "step ms", "paper ms", "coverage 95%"]
+    n_seeds = len(result.get("config", {}).get("seeds", []))
+    sections = [Section("Table I (paper 001)", _SOFTROBOT_INTRO + f"\n\nMean (std) over {n_seeds} seed(s); each "
+                        "seed re-runs the rig (ADC noise, drift) and the particle filter's random stream.",
+                        table=(header, rows))]
+    rob = result.get("robustness")
+    if rob:
+        sections.append(Section(
+            "Random sequences", f"{len(rob['signals'])} chirps, staircases, random steps and smooth random sequences "
+            "with random hidden offsets (never the calibration runs), one rig run each.",
+            table=(["method", "nRMSE % mean", "nRMSE % max", "coverage mean", "coverage min"],
+                   [[m, r["nrmse_pct_mean"], r["nrmse_pct_max"], _cov(r["coverage_95_mean"]), _cov(r["coverage_95_min"])]
+                    for m, r in rob["methods"].items()])))
+    if result.get("checks"):
+        sections.append(Section("Checks", table=(["check", "passed"],
+                                                 [[k, "yes" if v else "NO"] for k, v in result["checks"].items()])))
+    captions = {"fig8_data": "Fig. 8: training input (one epoch), test inputs nominal vs actual [kPa], angle [deg] and "
+                             "sensor [mV] over time [s]",
+                "fig10_estimates": "Fig. 10: estimated angle [deg] (95 % interval shaded) against the true angle over "
+                                   "time [s], and against the nominal pressure [kPa]",
+                "fig12_particles": "Fig. 12: VaI+PF's particles at one step, predicted, weighted and resampled, over "
+                                   "the bending angle [deg]"}
+    figs = result.get("figures", {})
+    sections.append(Section("Figures", images=[(captions.get(k, k), fig_dir / v) for k, v in figs.items()]))
+    config = dict(result.get("config", {}), seconds=result.get("seconds"), **(config or {}))
+    return write_report(out_dir, "bayesense — soft-robot benchmark (Table I)", sections, config)

@@ -6,7 +6,10 @@ Protocol (SPEC §2, paper §VI):
   (22,400 samples, 1 % input noise) and one validation epoch (5,600), 28,000 in all. The models
   are trained on what the lab records: the (noisy) nominal input :math:`u`, the noisy camera
   angle :math:`x` (deg) and the sensor voltage :math:`y` (used in mV). Evaluation is against the
-  rig's true angle.
+  rig's true angle. A user's log (CSV/Parquet: pressure, angle label, sensor at a fixed rate) goes
+  through the same fitting: :mod:`bayesense.experiments.softrobot_data` splits it the same way
+  (the last 20 % validates) and ``train_models(data=...)`` fits it; :func:`filter_log` estimates
+  the angle of a log from its pressure and sensor columns alone.
 * **models** — :class:`SoftRobotModels`: actuator :math:`p(x_{t+1} \mid x_t, u_t, u_{t-1})` and sensor
   :math:`p(y_t \mid x_t, x_{t-1}, y_{t-1})` as sparse GPs (ARD SE, constant mean; VFE with
   pseudo-inputs) and as CVAEs (latent 10, hidden 250/60, the paper's Adam schedule; their
@@ -76,7 +79,8 @@ from ..models.baselines import (
 )
 from ..models.cvae import CVAE, fit_cvae, load_cvae, save_cvae
 from ..sim.pneunet import P_MAX_KPA, P_MIN_KPA, run
-from ..sim.pneunet_data import TEST_OFFSETS, collect_training_data, nrmse, test_signals
+from ..sim.pneunet_data import TEST_OFFSETS, nrmse, test_signals
+from .softrobot_data import Record, TrainingData, simulated_training_data
 from .softrobot_estimators import (
     METHODS,
     PROBABILISTIC,
@@ -106,7 +110,12 @@ __all__ = [
     "SoftRobotModels",
     "TrainConfig",
     "default_model_dir",
+    "filter_log",
     "filter_payload",
+    "LogFilterResult",
+    "log_filter_columns",
+    "log_filter_payload",
+    "run_methods",
     "user_model_dir",
     "evaluate",
     "format_table",
@@ -363,13 +372,21 @@ def _exact_comparison(name: str, X, Y, Xv, Yv, n: int, seed: int) -> dict:
 
 
 def train_models(seed: int = 0, config: TrainConfig | None = None,
-                 progress: Callable[[str], None] | None = None) -> SoftRobotModels:
-    """Collect the training data on the rig and fit every model (``bayesense softrobot train``).
+                 progress: Callable[[str], None] | None = None, *, data: TrainingData | None = None) -> SoftRobotModels:
+    """Fit every model on a training record (``bayesense softrobot train [--data FILE]``).
 
     Args:
-        seed: seeds the rig's training run, the subsets and every model's initialization.
+        seed: seeds the subsets and every model's initialization, and — without ``data`` — the
+            rig's training run.
         config: sizes and budgets; default :class:`TrainConfig` (paper scale).
         progress: called with a short description as each of the :data:`TRAIN_STAGES` starts.
+        data: the training and validation records (:func:`~bayesense.experiments.softrobot_data.read_training_log`
+            for a user's log); default: collected on the simulated rig
+            (:func:`~bayesense.experiments.softrobot_data.simulated_training_data` with ``seed``).
+            Both go through the same fitting; the DBN calibration (:func:`calibrate_dbn`) runs
+            the simulated rig, so it is done for simulator data only: models trained from a file
+            keep ``config.dbn`` (the defaults are the shipped calibration's choice), and
+            ``info["calibration"]`` says so.
 
     Returns:
         :class:`SoftRobotModels` with ``info`` holding timings and held-out accuracies.
@@ -379,9 +396,12 @@ def train_models(seed: int = 0, config: TrainConfig | None = None,
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise ConfigError(f"seed must be an integer, got {seed!r}")
     t_all = time.perf_counter()
-    say("collecting training data on the rig")
-    ds = collect_training_data(int(seed))
-    train, valid = ds.train, ds.valid
+    if data is None:
+        say("collecting training data on the rig")
+        data = simulated_training_data(int(seed))
+    else:
+        say(f"training data from {data.source.get('path', data.source.get('kind'))}")
+    train, valid = data.train, data.valid
     if cfg.max_samples is not None:
         train = train.segment(0, min(len(train), int(cfg.max_samples)))
         valid = valid.segment(0, min(len(valid), max(int(cfg.max_samples) // 4, 200)))
@@ -390,9 +410,13 @@ def train_models(seed: int = 0, config: TrainConfig | None = None,
     xs_train, den = denoise_labels(train.camera_deg, cam_sd)
     xs_valid = denoise_labels(valid.camera_deg, cam_sd, widths=(den["width_samples"],))[0]
     P, V = training_pairs(train, xs_train), training_pairs(valid, xs_valid)
+    # the simulated regulator's full range; a file's: the pressures it was trained on
+    p_range = ([P_MIN_KPA, P_MAX_KPA] if data.from_simulator
+               else [float(np.min(train.pressure_kpa)), float(np.max(train.pressure_kpa))])
     info: dict = {"seed": int(seed), "num_train": len(train), "num_valid": len(valid),
-                  "train_config": cfg.to_json(), "bayesense_version": __version__,
-                  "pressure_range_kpa": [P_MIN_KPA, P_MAX_KPA],
+                  "train_config": cfg.to_json(), "bayesense_version": __version__, "data": data.source,
+                  "sample_rate_hz": 1.0 / float(train.dt_s),
+                  "pressure_range_kpa": p_range,
                   "angle_range_deg": [float(train.camera_deg.min()), float(train.camera_deg.max())],
                   "seconds": {}, "gp_validation": {}, "camera_sd_deg_train": cam_sd, "label_denoising": den}
 
@@ -445,7 +469,11 @@ def train_models(seed: int = 0, config: TrainConfig | None = None,
                                    "rnn": {"window": rnn.config.window, "rmse": rnn.fit_info.best_valid_rmse}}
     models = SoftRobotModels(gps["actuator"], gps["sensor"], gps["ss_transition"], gps["ss_sensor"],
                              cvaes["actuator"], cvaes["sensor"], pf, rnn, cfg.dbn, info, cvae_target="increment")
-    if cfg.calibration is not None:
+    if cfg.calibration is not None and not data.from_simulator:
+        say("calibration skipped (it runs the simulated rig; trained from a file)")
+        info["calibration"] = {"skipped": "trained from a file: calibrate_dbn runs the simulated rig, so the "
+                                          "models keep TrainConfig.dbn", "dbn_config": cfg.dbn.to_json()}
+    elif cfg.calibration is not None:
         say("calibrating the DBN filters on calibration runs")
         t_cal = time.perf_counter()
         models.dbn_config, info["calibration"] = calibrate_dbn(models, int(seed) + 1, cfg.calibration,
@@ -489,25 +517,49 @@ def _sha256(path: Path) -> str:
 
 
 def save_models(models: SoftRobotModels, out_dir) -> Path:
-    """Write every model into ``out_dir`` (safetensors + JSON, never pickle) and a manifest ``models.json``."""
+    """Write every model into ``out_dir`` (safetensors + JSON, never pickle) and a manifest ``models.json``.
+
+    Atomic as far as the file system allows: everything is written into a temporary folder beside
+    ``out_dir`` first, so a failure leaves ``out_dir`` as it was (or absent). A new folder is then
+    renamed into place; into an existing one (other files in it are kept) the old manifest is
+    removed, the model files are renamed over the old ones, and the new manifest comes last — a
+    folder is a model folder only with its manifest, whose checksums :func:`load_models` verifies.
+    """
+    import shutil
+    import tempfile
+
     out = Path(out_dir)
     if out.exists() and not out.is_dir():
         raise ModelFileError(f"{out} exists and is not a folder")
-    out.mkdir(parents=True, exist_ok=True)
-    save(models.actuator_gp, out / _FILES["actuator_gp"])
-    save(models.sensor_gp, out / _FILES["sensor_gp"])
-    save(models.ss_transition_gp, out / _FILES["ss_transition_gp"])
-    save(models.ss_sensor_gp, out / _FILES["ss_sensor_gp"])
-    save_cvae(models.actuator_cvae, out / _FILES["actuator_cvae"])
-    save_cvae(models.sensor_cvae, out / _FILES["sensor_cvae"])
-    save_polyfit(models.polyfit, out / _FILES["polyfit"])
-    save_rnn(models.rnn, out / _FILES["rnn"])
-    manifest = {"format": MODELS_FORMAT, "format_version": MODELS_FORMAT_VERSION, "experiment": EXPERIMENT,
-                "files": {k: {"name": v, "sha256": _sha256(out / v)} for k, v in _FILES.items()},
-                "dbn_config": models.dbn_config.to_json(), "cvae_target": models.cvae_target, "info": models.info}
-    from ..report import atomic_write_text
-
-    atomic_write_text(out / MANIFEST, json.dumps(manifest, indent=2, default=float))
+    parent = out.parent if str(out.parent) else Path(".")
+    parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(dir=parent, prefix=f".tmp-{out.name}-"))
+    try:
+        os.chmod(stage, 0o755)  # mkdtemp creates 0700; model folders are meant to be shared
+        save(models.actuator_gp, stage / _FILES["actuator_gp"])
+        save(models.sensor_gp, stage / _FILES["sensor_gp"])
+        save(models.ss_transition_gp, stage / _FILES["ss_transition_gp"])
+        save(models.ss_sensor_gp, stage / _FILES["ss_sensor_gp"])
+        save_cvae(models.actuator_cvae, stage / _FILES["actuator_cvae"])
+        save_cvae(models.sensor_cvae, stage / _FILES["sensor_cvae"])
+        save_polyfit(models.polyfit, stage / _FILES["polyfit"])
+        save_rnn(models.rnn, stage / _FILES["rnn"])
+        manifest = {"format": MODELS_FORMAT, "format_version": MODELS_FORMAT_VERSION, "experiment": EXPERIMENT,
+                    "files": {k: {"name": v, "sha256": _sha256(stage / v)} for k, v in _FILES.items()},
+                    "dbn_config": models.dbn_config.to_json(), "cvae_target": models.cvae_target, "info": models.info}
+        (stage / MANIFEST).write_text(json.dumps(manifest, indent=2, default=float), encoding="utf-8")
+        for f in stage.iterdir():
+            os.chmod(f, 0o644)
+        if not out.exists():
+            stage.rename(out)
+        else:
+            (out / MANIFEST).unlink(missing_ok=True)
+            for name in _FILES.values():
+                os.replace(stage / name, out / name)
+            os.replace(stage / MANIFEST, out / MANIFEST)
+    finally:
+        if stage.exists():
+            shutil.rmtree(stage, ignore_errors=True)
     return out
 
 
@@ -901,12 +953,122 @@ def _evaluate_into(models, signals, methods, seeds, keep, config, adv, results, 
             truth = rec.truth.angle_deg
             if keep:
                 runs[sname].append(rec)
-            for m in methods:
-                est = make_estimator(m, models, seed=int(seed) * 1000 + si, config=config)
-                e = est.run(rec.pressure_kpa, rec.sensor_v)
+            ests = run_methods(models, rec.pressure_kpa, rec.sensor_v, methods, int(seed) * 1000 + si,
+                               config=config, progress=adv)
+            for m, e in ests.items():
                 results[m][sname].append(SignalResult(100.0 * float(nrmse(e.mean, truth)), _coverage(e, truth),
                                                       float(np.median(e.step_ms)), e if keep else None))
-                adv(1)
+
+
+def run_methods(models: SoftRobotModels, pressure_kpa, sensor_v, methods: Sequence[str] = METHODS, seed: int = 0, *,
+                config: DBNConfig | None = None, progress: Callable[[int], None] | None = None) -> dict[str, Estimate]:
+    """Every method on one record (the common path of :func:`evaluate` and :func:`filter_log`).
+
+    Args:
+        pressure_kpa, sensor_v: ``(T,)`` nominal pressure (kPa) and sensor voltage (V).
+        methods: estimator names. seed: the particle filter's random stream.
+        config: DBN filter settings (default: the models'). progress: called with 1 per method.
+
+    Returns:
+        ``{method: Estimate}`` in the order of ``methods``.
+    """
+    adv = progress or (lambda n=1: None)
+    out = {}
+    for m in methods:
+        out[m] = make_estimator(m, models, seed=int(seed), config=config).run(pressure_kpa, sensor_v)
+        adv(1)
+    return out
+
+
+# ------------------------------------------------------------------------------------------------
+# filtering a user's log
+# ------------------------------------------------------------------------------------------------
+@dataclass
+class LogFilterResult:
+    """Estimates of every method on one log (:func:`filter_log`).
+
+    Attributes:
+        record: the log. estimates: ``{method: Estimate}`` (per-step mean, variance, step time).
+        metrics: ``{method: {"nrmse_pct", "coverage_95", "step_ms_median"}}``; the first two are
+            against the log's angle column (``None`` without one; ``coverage_95`` also ``None`` for
+            estimators without uncertainty).
+        seed: the seed given (the particle filter's stream is ``seed * 1000``, the one
+            :func:`evaluate` gives the first signal).
+    """
+
+    record: Record
+    estimates: dict[str, Estimate]
+    metrics: dict[str, dict]
+    seed: int
+
+
+def filter_log(models: SoftRobotModels, record: Record, methods: Sequence[str] = METHODS, seed: int = 0, *,
+               progress: Callable[[int], None] | None = None) -> LogFilterResult:
+    """Estimate the angle of a logged record from its pressure and sensor columns alone.
+
+    The angle column, when the record has one, is used only to score the estimates (nRMSE, Eq. 32,
+    and the 95 %-interval coverage). The record must be at the models' rate and within their
+    trained pressure range (:func:`~bayesense.experiments.softrobot_data.read_log` then
+    :func:`~bayesense.experiments.softrobot_data.check_pressure_range` name the row at fault).
+
+    Raises:
+        ConfigError: unknown method, a log at another rate than the models'.
+        DataFileError: pressures outside the trained range; a constant angle column (nRMSE undefined).
+    """
+    from .softrobot_data import check_pressure_range, require_rate_match
+
+    for m in methods:
+        if m not in METHODS:
+            raise ConfigError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        raise ConfigError(f"seed must be an integer, got {seed!r}")
+    require_rate_match(record, models.info.get("sample_rate_hz", SAMPLE_RATE_HZ))
+    check_pressure_range(record, *models.pressure_range_kpa)
+    u, y = validate_record(record.pressure_kpa, record.sensor_v, min_len=MIN_SAMPLES)
+    ref = record.camera_deg
+    if ref is not None and float(np.ptp(ref)) <= 0:
+        where = f"{record.path}: " if record.path is not None else ""
+        raise DataFileError(f"{where}the angle column is constant ({ref[0]:g} deg); nRMSE against it is undefined "
+                            "(leave the column out to get the estimates only)")
+    with _OneThread():
+        ests = run_methods(models, u, y, methods, int(seed) * 1000, progress=progress)
+    metrics = {}
+    for m, e in ests.items():
+        metrics[m] = {"nrmse_pct": None if ref is None else 100.0 * float(nrmse(e.mean, ref)),
+                      "coverage_95": None if ref is None else _coverage(e, ref),
+                      "step_ms_median": float(np.median(e.step_ms))}
+    return LogFilterResult(record, ests, metrics, int(seed))
+
+
+def log_filter_payload(res: LogFilterResult, model: str, columns: dict | None = None) -> dict:
+    """The JSON of ``filter --data``: the log, and per method the scores and the per-step estimates.
+
+    Schema: ``methods.<name>.{nrmse_pct, coverage_95, step_ms_median, mean_deg: [T], var_deg2: [T] | null}``,
+    ``data.{path, rows, rate_hz, columns, reference}``, ``time_s: [T]``, ``seed``, ``model``.
+    """
+    rec = res.record
+    methods = {}
+    for m, e in res.estimates.items():
+        methods[m] = dict(res.metrics[m], mean_deg=[float(v) for v in e.mean],
+                          var_deg2=None if e.var is None else [float(v) for v in e.var])
+    return {"experiment": EXPERIMENT, "mode": "log", "seed": res.seed, "model": model,
+            "data": {"path": None if rec.path is None else str(rec.path), "rows": len(rec), "rate_hz": rec.rate_hz,
+                     "columns": columns, "reference": None if rec.camera_deg is None else "angle column"},
+            "time_s": [float(t) for t in rec.time_s], "methods": methods}
+
+
+def log_filter_columns(res: LogFilterResult) -> dict[str, np.ndarray]:
+    """The per-step CSV of ``filter --data``: ``time_s, pressure_kpa, sensor_v[, angle_deg]``, then
+    ``<method>_mean_deg`` and, for estimators with uncertainty, ``<method>_var_deg2``."""
+    rec = res.record
+    cols = {"time_s": rec.time_s, "pressure_kpa": rec.pressure_kpa, "sensor_v": rec.sensor_v}
+    if rec.camera_deg is not None:
+        cols["angle_deg"] = rec.camera_deg
+    for m, e in res.estimates.items():
+        cols[f"{m}_mean_deg"] = e.mean
+        if e.var is not None:
+            cols[f"{m}_var_deg2"] = e.var
+    return cols
 
 
 def filter_payload(ev: dict, signals: dict, seed: int, model: str) -> dict:
