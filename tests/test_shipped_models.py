@@ -26,7 +26,7 @@ def test_shipped_viscosity_model_loads_and_predicts_fresh_rig_data_as_recorded()
     d = collect_training_data(n_points=1014, seed=424242)  # one full 13x13 grid + as many random actions per liquid, as in training
     pick = np.arange(1014)
     X = torch.as_tensor(np.column_stack([d.theta, d.actions])[pick], dtype=torch.float64)
-    Y = V.model_observation(gp, d.features[pick])
+    Y = V.model_observation(gp, d.features[pick], d.actions[pick])
     m, v = gp.predict(X)
     nll = (0.5 * (torch.log(2 * math.pi * v) + (Y - m).pow(2) / v)).mean(-1)  # per point, mean over outputs
     se = float(nll.std()) / math.sqrt(nll.numel())

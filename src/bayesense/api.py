@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import torch
 
 from .errors import ShapeError
-from .gaussian import Gaussian, as_tensor, check_finite
+from .gaussian import as_tensor, check_finite
 
 
 @dataclass(frozen=True)
@@ -68,6 +68,7 @@ class ViscosityEstimator:
                  time_cap_s: float = 0.5, seed: int = 0):
         from .active import check_strategy_name, make_strategy
         from .experiments import viscosity as V
+        from .experiments.viscosity_noise import RunBelief
         from .models import GP
 
         pm, pv = V._check_prior(prior)  # options first: loading the default model may train it
@@ -76,11 +77,12 @@ class ViscosityEstimator:
         self.gp = model if isinstance(model, GP) else V.load_sensor_model(model)
         V._check_model(self.gp)
         self.box = V.model_box(self.gp)
-        self._model = V.observation_model(self.gp)
+        self._run = RunBelief(self.gp, (pm, pv))
         self._strategy = make_strategy(strategy, self.box, V.FIRST_ACTION, steps, gp=self.gp,
-                                       **({"time_cap_s": time_cap_s} if strategy == "active" else {}))
+                                       **({"time_cap_s": time_cap_s, "objective_factory": lambda _b: self._run.objective()}
+                                          if strategy == "active" else {}))
         self._gen = torch.Generator().manual_seed(seed)
-        self.belief = Gaussian(torch.tensor([pm], dtype=torch.float64), torch.tensor([[pv]], dtype=torch.float64))
+        self.belief = self._run.theta
         self.step_count = 0
         self._last_select_ms = 0.0
 
@@ -98,9 +100,10 @@ class ViscosityEstimator:
         y = check_finite(as_tensor(observation, name="observation").reshape(-1), "observation")
         if y.shape[0] != self.gp.output_dim:
             raise ShapeError(f"observation must have {self.gp.output_dim} values, got {y.shape[0]}")
-        y = V.model_observation(self.gp, y.numpy())
+        y = V.model_observation(self.gp, y.numpy(), x.numpy())
         t0 = time.perf_counter()
-        self.belief = V.update_belief(self._model, self.belief, x, y).filtered
+        self._run.update(x, y)
+        self.belief = self._run.theta
         ms = (time.perf_counter() - t0) * 1e3
         self.step_count += 1
         return Estimate(float(self.belief.mean[0]), float(self.belief.cov[0, 0]), self.step_count, ms,

@@ -48,6 +48,11 @@ def viscosity_gp_slices(gp, path: Path, n: int = 81) -> str:
         Z = torch.as_tensor(np.column_stack([np.full(F.size, th), F.ravel(), A.ravel()]), dtype=torch.float64)
         m, _ = gp.predict(Z)
         m = m.numpy()
+        from .experiments.viscosity_noise import whitening_of
+
+        w = whitening_of(gp)
+        if w is not None:  # back to feature units (log band power) at each action
+            m = w.invert(m, Z[:, 1:].numpy())
         for i, b in enumerate(bins):
             ax = axes[i, j]
             im = ax.pcolormesh(F, A, m[:, b].reshape(F.shape), shading="auto", cmap="jet")

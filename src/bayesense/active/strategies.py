@@ -123,10 +123,14 @@ class ActiveStrategy(Strategy):
     gp: object = None
     time_cap_s: float = 0.5
     optimizer_options: dict = field(default_factory=dict)
+    objective_factory: object = None  # belief -> objective; default InformationObjective(gp, mean, cov)
     name: str = field(default="active", init=False)
 
     def _select(self, step, belief, generator, t0):
-        objective = InformationObjective(self.gp, belief.mean, belief.cov)
+        if self.objective_factory is not None:
+            objective = self.objective_factory(belief)
+        else:
+            objective = InformationObjective(self.gp, belief.mean, belief.cov)
         opts = {"grid_points": scoring_grid_for(self.gp, self.box), **self.optimizer_options}
         res = optimize_action(objective, self.box, time_cap_s=self.time_cap_s, generator=generator, **opts)
         return Selection(res.x, (time.perf_counter() - t0) * 1e3, mi=res.value, detail=res)

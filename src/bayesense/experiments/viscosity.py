@@ -31,6 +31,7 @@ from ..features.tactile import FEATURE_LOG_FLOOR
 from ..filters import ExactMoments, GPConditional, StateSpaceModel, update
 from ..gaussian import Gaussian
 from ..models import GP, GPHyper, fit_gp, grid_inducing, load, save
+from .viscosity_noise import RunBelief
 
 EXPERIMENT = "viscosity"
 BOX = ActionBox((0.3, -25.0), (1.1, 25.0), names=("frequency", "angle"), units=("Hz", "deg"))
@@ -101,6 +102,8 @@ def train_sensor_model(
     data_columns=None,
     valid_fraction: float = 0.1,
     progress: Callable[[int], None] | None = None,
+    whiten: bool = True,
+    grasp_bias: bool = True,
 ) -> TrainResult:
     """Collect the paper's training set on the rig (or read ``data``) and fit the sensor model.
 
@@ -114,6 +117,9 @@ def train_sensor_model(
             sessions on the simulated rig (:func:`_validation_mask`) and for a user table with a
             ``grasp_id`` column, rows for a user table without one.
         progress: optional ``advance(n)`` callback.
+        whiten: model the action-dependent noise level (:mod:`.viscosity_noise`, needs repeated
+            (θ, action) rows; skipped when there are too few).
+        grasp_bias: fit the within-grasp error correlation (needs grasp sessions: the simulated rig).
 
     Choices within the paper's protocol (5070 recordings, 297 grid-initialized pseudo-inputs,
     shared hyperparameters, FITC and VFE compared on held-out NLL):
@@ -146,10 +152,13 @@ def train_sensor_model(
         groups = d.grasp_id
         source = "simulated rig"
     from ..features.tactile import stabilize_features
+    from .viscosity_noise import estimate_grasp_bias, estimate_whitening
 
     X = torch.as_tensor(np.column_stack([theta, actions]), dtype=torch.float64)
-    Y = torch.as_tensor(stabilize_features(feats), dtype=torch.float64)
     BOX.validate(X[:, 1:], name="training action")
+    Ylog = stabilize_features(feats)
+    whitening = estimate_whitening(theta, actions, Ylog, BOX.lower, BOX.upper) if whiten else None
+    Y = torch.as_tensor(whitening.apply(Ylog, actions) if whitening is not None else Ylog, dtype=torch.float64)
     N = X.shape[0]
     vmask = _validation_mask(N, valid_fraction, seed, groups)
     nv = int(vmask.sum())
@@ -172,6 +181,13 @@ def train_sensor_model(
     best = min(kinds, key=lambda k: metrics[k]["nll"])
     gp = fitted[best]
     th = X[:, 0]
+    bias_meta, bias_info = None, None
+    if grasp_bias and groups is not None:
+        with torch.no_grad():
+            resid = (Yt - gp.predict(Xt)[0]).numpy()
+        gtrain = np.asarray(groups)[~vmask.numpy()]
+        fit, bias_info = estimate_grasp_bias(resid, Xt[:, 1:].numpy(), gtrain, float(gp.params.noise_var), seed=seed)
+        bias_meta = fit.to_meta()
     gp.meta = {
         "experiment": EXPERIMENT,
         "kind": best,
@@ -186,12 +202,16 @@ def train_sensor_model(
         "seed": seed,
         "source": source,
         "bayesense_version": __version__,
-        "observation_transform": {"name": "log_floor", "floor": FEATURE_LOG_FLOOR},
+        "observation_transform": {"name": "log_floor", "floor": FEATURE_LOG_FLOOR,
+                                  **({"whitening": whitening.to_meta()} if whitening is not None else {})},
     }
+    if bias_meta is not None:
+        gp.meta["grasp_bias"] = bias_meta
+        gp.meta["grasp_bias_fit"] = bias_info
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
 
 
-def model_observation(gp: GP, features) -> torch.Tensor:
+def model_observation(gp: GP, features, action=None) -> torch.Tensor:
     """Map the paper's 11-D features to the model's observation space (as the model was trained).
 
     Models trained by :func:`train_sensor_model` record ``observation_transform`` in their meta
@@ -210,6 +230,12 @@ def model_observation(gp: GP, features) -> torch.Tensor:
 
             raise NonFiniteError("observation holds NaN/inf values; 11 finite feature values are required")
         y = stabilize_features(y, float(tr["floor"]))
+        if "whitening" in tr:
+            from .viscosity_noise import NoiseWhitening
+
+            if action is None:
+                raise ConfigError("this model whitens observations by the action: pass the action with the features")
+            y = NoiseWhitening.from_meta(tr["whitening"]).apply(y, np.asarray(action, dtype=np.float64))
     else:
         raise ModelFileError(f"the model asks for an unknown observation transform {tr!r}")
     return torch.as_tensor(y, dtype=torch.float64)
@@ -403,27 +429,27 @@ def run_estimation(
     viscosity_cst, steps, (pm, pv) = check_run_options(viscosity_cst, strategy, steps, prior)
     _check_model(gp)
     box = model_box(gp)
+    rb = RunBelief(gp, (pm, pv))
     strat = make_strategy(strategy, box, FIRST_ACTION, steps, gp=gp,
-                          **({"time_cap_s": time_cap_s} if strategy == "active" else {}))
+                          **({"time_cap_s": time_cap_s, "objective_factory": lambda _b: rb.objective()}
+                             if strategy == "active" else {}))
     rig = rig or BottleRig()
     session = BottleSession(rig, viscosity_cst, np.random.default_rng(seed))
     gen = torch.Generator().manual_seed(seed)
-    model = observation_model(gp)
-    belief = Gaussian(torch.tensor([pm], dtype=torch.float64), torch.tensor([[pv]], dtype=torch.float64))
     records = []
     for t in range(1, steps + 1):
-        sel = strat.select(t, belief, gen)
+        sel = strat.select(t, rb.theta, gen)
         x = box.validate(sel.action)
         rec = session.shake(float(x[0]), float(x[1]))
         # each recording renormalized on its own (per-step renormalization against drift), exactly
         # as the training recordings were (bayesense.sim.bottle_data)
-        y = model_observation(gp, features_from_texels(rec.texels, rig.config.frame_rate_hz))
+        y = model_observation(gp, features_from_texels(rec.texels, rig.config.frame_rate_hz), x.numpy())
         t0 = time.perf_counter()
-        upd = update_belief(model, belief, x, y)
+        ll = rb.update(x, y)
         update_ms = (time.perf_counter() - t0) * 1e3
-        belief = upd.filtered
+        belief = rb.theta
         r = StepRecord(t, float(x[0]), float(x[1]), float(belief.mean[0]), float(belief.cov[0, 0]),
-                       sel.select_ms, update_ms, sel.mi, float(upd.log_likelihood))
+                       sel.select_ms, update_ms, sel.mi, ll)
         if keep_signals:
             r.commanded_angle = np.asarray(rec.commanded_angle_deg)
             r.times = np.asarray(rec.times)
@@ -443,17 +469,16 @@ def estimate_from_file(gp: GP, path, *, prior=PRIOR, on_step=None, columns=None)
     pm, pv = _check_prior(prior)
     box = model_box(gp)
     box.validate(torch.as_tensor(actions, dtype=torch.float64), name="logged action")
-    model = observation_model(gp)
-    belief = Gaussian(torch.tensor([pm], dtype=torch.float64), torch.tensor([[pv]], dtype=torch.float64))
+    rb = RunBelief(gp, (pm, pv))
     records = []
     for i in range(actions.shape[0]):
         x = torch.as_tensor(actions[i], dtype=torch.float64)
-        y = model_observation(gp, feats[i])
+        y = model_observation(gp, feats[i], actions[i])
         t0 = time.perf_counter()
-        upd = update_belief(model, belief, x, y)
-        belief = upd.filtered
+        ll = rb.update(x, y)
+        belief = rb.theta
         r = StepRecord(i + 1, float(x[0]), float(x[1]), float(belief.mean[0]), float(belief.cov[0, 0]),
-                       0.0, (time.perf_counter() - t0) * 1e3, None, float(upd.log_likelihood))
+                       0.0, (time.perf_counter() - t0) * 1e3, None, ll)
         records.append(r)
         if on_step:
             on_step(r)

@@ -1,0 +1,486 @@
+r"""The viscosity sensor's noise, as a run sees it: heteroscedastic in the action, correlated within a grasp.
+
+Two facts about the tactile features that the paper's homoscedastic, independent-noise sensor model
+misses, measured on the simulated rig (and true of any re-grasped bottle):
+
+1. **The noise level depends on the action** by more than an order of magnitude. At f ≤ 0.6 Hz
+   little but noise and weak harmonics lies in the 1.35–2.9 Hz band and the (log) features
+   scatter with s.d. ≈ 0.65; at f ≥ 0.9 Hz, where the harmonics meet the slosh mode, the s.d. is
+   0.02–0.1. One noise variance shared by all actions (the paper's GP) is then set by the noisy
+   region: ≈ 20× too large where the information is and too small nowhere, which blurs the model
+   exactly where it matters.
+
+   *Whitening* (:class:`NoiseWhitening`): the model is trained on, and compares,
+   :math:`y' = (y - c) / s(x)`, with :math:`s(x)` the feature noise s.d. at action :math:`x`
+   estimated from repeated recordings of the same (liquid, action) in the training data and
+   smoothed over the action box. The transform is known and invertible at a known action, so the
+   mutual information :math:`I(\theta; y \mid x) = I(\theta; y' \mid x)` is unchanged by it, and
+   the GP's shared noise variance now fits every region.
+
+2. **Within one grasp the errors repeat.** A run keeps one grasp of the bottle; the contact
+   patches and texel gains of that grasp shift the features by an amount that persists from step
+   to step at the same action and fades over a few hundredths of a hertz / degrees of action
+   (measured correlation of per-grasp mean features: ≈ 0.4–0.5 for actions 0.04 Hz / 5° apart,
+   ≈ 0 for actions far apart). A filter that treats each step's error as independent becomes
+   overconfident as soon as an action is repeated — and the MI-optimal action often is.
+
+   *Grasp-bias state* (:class:`GraspBias`): the filter's state is :math:`s = [\theta, b]`,
+   :math:`b \in \mathbb R^E` the grasp's offset of the (whitened) features at the current action,
+   with :math:`y' = f(\theta, x) + b + w`, :math:`b \sim \mathcal N(0, \sigma_b^2 I)` at the start
+   and :math:`w` the rest of the noise (:math:`\sigma_w^2 = \sigma^2 - \sigma_b^2`, :math:`\sigma^2`
+   the GP's noise). Between steps :math:`b` follows the action: with
+   :math:`\rho = \exp(-\tfrac12 \lVert (x_t - x_{t-1}) / \ell_b \rVert^2)`,
+   :math:`b_t = \rho\, b_{t-1} + \sqrt{1 - \rho^2}\,\sigma_b\,\nu`, the Markov restriction of a
+   stationary SE process over the action (exact for repeats and for far jumps; a return to an
+   earlier region after a detour is treated as fresh). :math:`\sigma_b^2, \ell_b` are fitted to the
+   products of GP residuals of recording pairs within the same training grasp session (a
+   covariogram over the action distance).
+
+   The moments stay exact: :math:`b` enters linearly and :math:`(\theta, b)` is jointly Gaussian,
+   so :math:`E[b \mid \theta]` is linear in :math:`\theta` and
+   :math:`\mathrm{Cov}[b, f(\theta, x)] = \Sigma_{b\theta}\Sigma_{\theta\theta}^{-1}\mathrm{Cov}[\theta, f]`;
+   hence (with :math:`m, S_f, C_{\theta f}` the GP's exact uncertain-input moments)
+   :math:`E[y'] = m + \mu_b`,
+   :math:`\mathrm{Cov}[y'] = S_f - \sigma_b^2 I + \Sigma_{bb} + K + K^\top` with
+   :math:`K = \mathrm{Cov}[b, f]`, and :math:`\mathrm{Cov}[s, y'] = \mathrm{Cov}[s, f] + \Sigma_{s b}`.
+   The mutual information for a candidate action uses the carried-over bias belief, so a repeated
+   action's diminishing return is priced in.
+
+Models without these entries in their metadata (older files, or user tables without repeated
+actions / grasp sessions) run exactly as before: homoscedastic, independent steps.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from ..errors import ConfigError, ModelFileError, ShapeError
+from ..gaussian import Gaussian, cholesky
+
+F64 = torch.float64
+
+__all__ = ["GraspBias", "NoiseWhitening", "RunBelief", "estimate_grasp_bias", "estimate_whitening"]
+
+
+# ------------------------------------------------------------------------------------------------
+# 1. whitening: y' = (y - c) / s(x)
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class NoiseWhitening:
+    """Per-action feature noise s.d. ``s(x)`` on a grid over the action box, and the centre ``c``.
+
+    Attributes:
+        center: ``(E,)`` c. f_nodes: ``(nf,)``, a_nodes: ``(na,)`` grid nodes (model units).
+        log_scale: ``(nf, na)`` log s at the nodes (bilinear in between, clamped outside).
+    """
+
+    center: np.ndarray
+    f_nodes: np.ndarray
+    a_nodes: np.ndarray
+    log_scale: np.ndarray
+
+    def scale(self, actions) -> np.ndarray:
+        """s(x) ``(N,)`` for actions ``(N, 2)`` (or ``(2,)`` → ``()``)."""
+        a = np.asarray(actions, dtype=float)
+        single = a.ndim == 1
+        a = a.reshape(-1, 2)
+
+        def locate(nodes, v):
+            v = np.clip(v, nodes[0], nodes[-1])
+            i = np.clip(np.searchsorted(nodes, v, side="right") - 1, 0, len(nodes) - 2)
+            return i, (v - nodes[i]) / (nodes[i + 1] - nodes[i])
+
+        i, u = locate(self.f_nodes, a[:, 0])
+        j, w = locate(self.a_nodes, a[:, 1])
+        L = self.log_scale
+        ls = ((1 - u) * (1 - w) * L[i, j] + u * (1 - w) * L[i + 1, j] + (1 - u) * w * L[i, j + 1]
+              + u * w * L[i + 1, j + 1])
+        s = np.exp(ls)
+        return s[0] if single else s
+
+    def apply(self, Y, actions) -> np.ndarray:
+        """``y' = (y - c) / s(x)`` row by row."""
+        Y = np.asarray(Y, dtype=float)
+        s = self.scale(np.asarray(actions, dtype=float).reshape(-1, 2)).reshape(-1)
+        out = (Y.reshape(-1, self.center.size) - self.center) / s[:, None]
+        return out.reshape(Y.shape)
+
+    def invert(self, Yw, actions) -> np.ndarray:
+        """``y = c + s(x) y'`` (for plotting the model in feature units)."""
+        Yw = np.asarray(Yw, dtype=float)
+        s = self.scale(np.asarray(actions, dtype=float).reshape(-1, 2)).reshape(-1)
+        return (Yw.reshape(-1, self.center.size) * s[:, None] + self.center).reshape(Yw.shape)
+
+    def to_meta(self) -> dict:
+        return {"center": self.center.tolist(), "f_nodes": self.f_nodes.tolist(),
+                "a_nodes": self.a_nodes.tolist(), "log_scale": self.log_scale.tolist()}
+
+    @classmethod
+    def from_meta(cls, d: dict) -> NoiseWhitening:
+        try:
+            w = cls(np.asarray(d["center"], float), np.asarray(d["f_nodes"], float),
+                    np.asarray(d["a_nodes"], float), np.asarray(d["log_scale"], float))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ModelFileError(f"the model's noise whitening entry is malformed ({exc})") from exc
+        ok = (w.center.ndim == 1 and w.f_nodes.ndim == 1 and w.a_nodes.ndim == 1 and w.f_nodes.size >= 2
+              and w.a_nodes.size >= 2 and w.log_scale.shape == (w.f_nodes.size, w.a_nodes.size)
+              and np.all(np.diff(w.f_nodes) > 0) and np.all(np.diff(w.a_nodes) > 0)
+              and all(np.isfinite(v).all() for v in (w.center, w.f_nodes, w.a_nodes, w.log_scale)))
+        if not ok:
+            raise ModelFileError("the model's noise whitening entry is malformed (shapes or values)")
+        return w
+
+
+def estimate_whitening(theta, actions, Y, box_lower, box_upper, nodes: tuple[int, int] = (13, 13),
+                       min_groups: int = 20, smooth_cells: float = 0.7) -> NoiseWhitening | None:
+    """Estimate s(x) from repeated recordings of the same (θ, action); None if too few repeats.
+
+    Rows with equal θ and action (to 1e-6) form a group; each group with ≥ 2 rows gives the
+    within-group variance pooled over the outputs. Groups are assigned to the nearest node of an
+    ``nodes`` grid over the box, pooled per node (weighted by degrees of freedom), empty nodes take
+    their nearest filled neighbour, and log s is smoothed with a Gaussian of ``smooth_cells`` nodes.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    theta = np.asarray(theta, float).reshape(-1)
+    A = np.asarray(actions, float).reshape(-1, 2)
+    Y = np.asarray(Y, float)
+    key = np.round(np.column_stack([theta, A]) * 1e6).astype(np.int64)
+    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    keep = np.flatnonzero(counts >= 2)
+    if keep.size < min_groups:
+        return None
+    nf, na = nodes
+    fn = np.linspace(box_lower[0], box_upper[0], nf)
+    an = np.linspace(box_lower[1], box_upper[1], na)
+    ss = np.zeros((nf, na))
+    dof = np.zeros((nf, na))
+    for g in keep:
+        rows = np.flatnonzero(inv == g)
+        n = rows.size
+        v = Y[rows].var(0, ddof=1).mean()
+        f, a = A[rows[0]]
+        i = int(np.clip(np.rint((f - fn[0]) / (fn[1] - fn[0])), 0, nf - 1))
+        j = int(np.clip(np.rint((a - an[0]) / (an[1] - an[0])), 0, na - 1))
+        ss[i, j] += (n - 1) * v
+        dof[i, j] += n - 1
+    filled = dof > 0
+    logv = np.full((nf, na), np.nan)
+    logv[filled] = np.log(np.maximum(ss[filled] / dof[filled], 1e-300))
+    if not filled.all():
+        I, J = np.nonzero(filled)
+        for i, j in zip(*np.nonzero(~filled), strict=True):
+            k = np.argmin((I - i) ** 2 + (J - j) ** 2)
+            logv[i, j] = logv[I[k], J[k]]
+    logv = gaussian_filter(logv, smooth_cells, mode="nearest")
+    return NoiseWhitening(center=Y.mean(0), f_nodes=fn, a_nodes=an, log_scale=0.5 * logv)
+
+
+# ------------------------------------------------------------------------------------------------
+# 2. the grasp-bias state
+# ------------------------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class GraspBias:
+    """The noise of the whitened features as a run sees it.
+
+    Attributes:
+        noise_cov: ``(E, E)`` total observation-noise covariance (the GP's noise level, with the
+            measured correlation between neighbouring spectral bins).
+        bias_cov: ``(E, E)`` the part of it that is the grasp's offset ``b`` (≤ noise_cov).
+        lengthscale: ``(f Hz, φ deg)`` over which the offset decorrelates.
+    """
+
+    noise_cov: torch.Tensor
+    bias_cov: torch.Tensor
+    lengthscale: tuple[float, float]
+
+    @property
+    def white_cov(self) -> torch.Tensor:
+        return self.noise_cov - self.bias_cov
+
+    def rho(self, x: torch.Tensor, x_prev: torch.Tensor | None) -> torch.Tensor:
+        """Correlation of the offsets at ``x`` ``(..., 2)`` and ``x_prev`` ``(2,)`` (0 if no previous step)."""
+        if x_prev is None:
+            return torch.zeros(x.shape[:-1], dtype=F64)
+        ls = torch.as_tensor(self.lengthscale, dtype=F64)
+        return torch.exp(-0.5 * ((x - x_prev) / ls).pow(2).sum(-1))
+
+    def to_meta(self) -> dict:
+        return {"noise_cov": self.noise_cov.tolist(), "bias_cov": self.bias_cov.tolist(),
+                "lengthscale": list(self.lengthscale)}
+
+    @classmethod
+    def from_meta(cls, d: dict, E: int) -> GraspBias:
+        try:
+            g = cls(torch.tensor(d["noise_cov"], dtype=F64), torch.tensor(d["bias_cov"], dtype=F64),
+                    (float(d["lengthscale"][0]), float(d["lengthscale"][1])))
+        except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
+            raise ModelFileError(f"the model's noise-model entry is malformed ({exc})") from exc
+        ok = (g.noise_cov.shape == (E, E) and g.bias_cov.shape == (E, E)
+              and bool(torch.isfinite(g.noise_cov).all() and torch.isfinite(g.bias_cov).all())
+              and all(math.isfinite(v) and v > 0 for v in g.lengthscale))
+        if ok:
+            ok = (float(torch.linalg.eigvalsh(g.white_cov).min()) > 0
+                  and float(torch.linalg.eigvalsh(g.bias_cov).min()) >= -1e-12)
+        if not ok:
+            raise ModelFileError(f"the model's noise-model entry is invalid: covariances must be {E}x{E}, "
+                                 "0 <= bias_cov < noise_cov, lengthscales > 0")
+        return g
+
+
+def _psd_clip(A: np.ndarray, lo: float = 0.0) -> np.ndarray:
+    A = 0.5 * (A + A.T)
+    w, V = np.linalg.eigh(A)
+    return (V * np.maximum(w, lo)) @ V.T
+
+
+def estimate_grasp_bias(residuals, actions, groups, noise_var: float, max_share: float = 0.9,
+                        max_pairs: int = 200_000, seed: int = 0) -> tuple[GraspBias, dict]:
+    r"""Fit the noise model to GP residuals of the training recordings.
+
+    * ``noise_cov``: the residual covariance across the E outputs, rescaled so that its mean
+      diagonal equals the GP's noise variance (the GP keeps its calibrated level; the neighbouring
+      spectral bins' correlation, ≈ 0.5–0.8 from the window's leakage, is what is added).
+    * ``bias_cov`` and ``lengthscale``: a covariogram ``Σ_b exp(-½‖Δx/ℓ‖²)`` fitted by least squares
+      to the residual products of recording pairs within one grasp session (ℓ on a log grid with the
+      products averaged over outputs, then the matrix Σ_b in closed form), projected so that
+      ``0 ≤ Σ_b ≤ max_share · noise_cov``.
+
+    Returns:
+        the fit and a summary dict (pairs used, fitted values).
+    """
+    R = np.asarray(residuals, float)
+    A = np.asarray(actions, float).reshape(-1, 2)
+    g = np.asarray(groups).reshape(-1)
+    if not (R.shape[0] == A.shape[0] == g.shape[0]):
+        raise ShapeError(f"residuals {R.shape}, actions {A.shape} and groups {g.shape} must have equal rows")
+    order = np.argsort(g, kind="stable")
+    gs = g[order]
+    starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
+    ends = np.r_[starts[1:], gs.size]
+    ii, jj = [], []
+    for s, e in zip(starts, ends, strict=True):
+        idx = order[s:e]
+        if idx.size < 2:
+            continue
+        a, b = np.triu_indices(idx.size, 1)
+        ii.append(idx[a])
+        jj.append(idx[b])
+    if not ii:
+        raise ConfigError("grasp sessions with at least two recordings are needed to fit the grasp bias")
+    ii, jj = np.concatenate(ii), np.concatenate(jj)
+    if ii.size > max_pairs:
+        pick = np.random.default_rng(seed).choice(ii.size, max_pairs, replace=False)
+        ii, jj = ii[pick], jj[pick]
+    prod = (R[ii] * R[jj]).mean(1)
+    d = A[ii] - A[jj]
+    best = None
+    for lf in np.geomspace(0.005, 1.0, 31):
+        for la in np.geomspace(0.5, 200.0, 31):
+            k = np.exp(-0.5 * ((d[:, 0] / lf) ** 2 + (d[:, 1] / la) ** 2))
+            kk = float(k @ k)
+            if kk <= 0:
+                continue
+            v = max(float(prod @ k) / kk, 0.0)
+            sse = float(((prod - v * k) ** 2).sum())
+            if best is None or sse < best[0]:
+                best = (sse, v, lf, la)
+    _, v, lf, la = best
+    k = np.exp(-0.5 * ((d[:, 0] / lf) ** 2 + (d[:, 1] / la) ** 2))
+    Sb = (R[ii] * k[:, None]).T @ R[jj] / float(k @ k)
+    Sb = _psd_clip(Sb)
+    C = np.cov(R.T)
+    N = C * (noise_var / float(np.mean(np.diag(C))))
+    # 0 <= Sb <= max_share * N: clip the eigenvalues of N^-1/2 Sb N^-1/2 to [0, max_share]
+    L = np.linalg.cholesky(N)
+    Li = np.linalg.inv(L)
+    M = _psd_clip(Li @ Sb @ Li.T)
+    w, V = np.linalg.eigh(M)
+    capped = bool(w.max() > max_share)
+    Sb = L @ ((V * np.clip(w, 0.0, max_share)) @ V.T) @ L.T
+    Sb = 0.5 * (Sb + Sb.T)
+    fit = GraspBias(torch.tensor(N, dtype=F64), torch.tensor(Sb, dtype=F64), (float(lf), float(la)))
+    info = {"pairs": int(ii.size), "mean_bias_var_fitted": v, "mean_bias_var": float(np.mean(np.diag(Sb))),
+            "lengthscale": list(fit.lengthscale), "noise_var": float(noise_var),
+            "residual_var": float(np.mean(np.diag(C))), "capped": capped}
+    return fit, info
+
+
+# ------------------------------------------------------------------------------------------------
+# the run's belief over [θ, b(x_1), ..., b(x_K)] and its updates
+# ------------------------------------------------------------------------------------------------
+REUSE_RHO = 0.999  # an action this correlated with a visited one reuses that action's offset
+
+
+class RunBelief:
+    r"""The belief of one estimation run over θ and, when the model has a noise model, the grasp offsets.
+
+    The state is :math:`[\theta, b(x_1), \dots, b(x_K)]`, one offset block per distinct action
+    visited (an action with correlation ≥ :data:`REUSE_RHO` to a visited one reuses its block).
+    Under the prior the blocks are jointly Gaussian with covariance :math:`\rho(x_i, x_j)\,\Sigma_b`,
+    so a new action's offset is the linear combination :math:`a^\top b` of the stored ones plus an
+    independent part of covariance :math:`(1 - p^\top P^{-1} p)\Sigma_b`
+    (:math:`p_k = \rho(x, x_k)`, :math:`P_{kl} = \rho(x_k, x_l)`, :math:`a = P^{-1}p`): appending it
+    keeps every moment exact.
+
+    Args:
+        gp: the sensor model (its meta says whether to whiten and which noise model to use).
+        prior: ``(mean, variance)`` of θ.
+    """
+
+    def __init__(self, gp, prior: tuple[float, float]):
+        from ..filters import ExactMoments, GPConditional, StateSpaceModel, linear_gaussian
+
+        self.gp = gp
+        self.bias = grasp_bias_of(gp)
+        self.E = gp.output_dim
+        pm, pv = prior
+        self._theta_obs = GPConditional(gp, state_dim=1, state_inputs=[0], input_index=[0, 1])
+        self._exact = ExactMoments()
+        static = linear_gaussian(torch.eye(1, dtype=F64), torch.zeros(1, 1, dtype=F64))
+        self.model = StateSpaceModel(static, self._theta_obs)
+        self.state = Gaussian(torch.tensor([pm], dtype=F64), torch.tensor([[pv]], dtype=F64))
+        self.actions = torch.zeros(0, 2, dtype=F64)  # visited actions, one per offset block
+        if self.bias is not None:
+            self._adjust = self.bias.white_cov - gp.params.noise_var * torch.eye(self.E, dtype=F64)
+        self.last_action: torch.Tensor | None = None
+
+    @property
+    def theta(self) -> Gaussian:
+        """The marginal belief over θ (what the strategies and the user see)."""
+        return Gaussian(self.state.mean[:1], self.state.cov[:1, :1])
+
+    @property
+    def num_blocks(self) -> int:
+        return self.actions.shape[0]
+
+    def _P(self) -> torch.Tensor:
+        X = self.actions
+        ls = torch.as_tensor(self.bias.lengthscale, dtype=F64)
+        d = (X[:, None, :] - X[None, :, :]) / ls
+        return torch.exp(-0.5 * d.pow(2).sum(-1)) + 1e-9 * torch.eye(X.shape[0], dtype=F64)
+
+    def _with_block(self, x: torch.Tensor) -> tuple[Gaussian, torch.Tensor, int]:
+        """The state with the offset block of action ``x`` (appended if new), the actions, the block index."""
+        K, E = self.num_blocks, self.E
+        m, P = self.state.mean, self.state.cov
+        if K:
+            p = self.bias.rho(x, self.actions)  # (K,)
+            k = int(torch.argmax(p))
+            if float(p[k]) >= REUSE_RHO:
+                return self.state, self.actions, k
+            a = torch.linalg.solve(self._P(), p)  # (K,)
+            A = torch.kron(a[None, :], torch.eye(E, dtype=F64))  # (E, K E): b(x) = A b_stored + fresh
+            idx = slice(1, 1 + K * E)
+            m_new = A @ m[idx]
+            C_new = P[:, idx] @ A.T  # (n, E)
+            V_new = A @ P[idx, idx] @ A.T + max(0.0, 1.0 - float(a @ p)) * self.bias.bias_cov
+        else:
+            m_new = torch.zeros(E, dtype=F64)
+            C_new = torch.zeros(m.shape[0], E, dtype=F64)
+            V_new = self.bias.bias_cov.clone()
+        n = m.shape[0]
+        P2 = torch.zeros(n + E, n + E, dtype=F64)
+        P2[:n, :n] = P
+        P2[:n, n:] = C_new
+        P2[n:, :n] = C_new.T
+        P2[n:, n:] = 0.5 * (V_new + V_new.T)
+        return Gaussian(torch.cat([m, m_new]), P2), torch.cat([self.actions, x.reshape(1, 2)]), K
+
+    def predict_observation(self, x: torch.Tensor):
+        """Exact moments of the next model-space observation at action ``x`` (nothing is changed).
+
+        Returns ``(state, actions, y_mean (E,), S (E, E), C (n, E) = Cov[state, y])``, ``state`` being
+        the belief with the action's offset block in place.
+        """
+        x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
+        st, acts, k = self._with_block(x)
+        E = self.E
+        m, P = st.mean, st.cov
+        sel = slice(1 + k * E, 1 + (k + 1) * E)
+        mo = self._theta_obs.moments(m[:1], P[:1, :1], x)  # f's moments under the θ marginal
+        C_sf = P[:, :1] @ (mo.cross_cov / P[0, 0])  # (n, E) Cov[s, f] by Gaussian conditioning on θ
+        Kbf = C_sf[sel]  # Cov[b_k, f]
+        S = mo.cov + self._adjust + P[sel, sel] + Kbf + Kbf.T
+        return st, acts, mo.mean + m[sel], 0.5 * (S + S.T), C_sf + P[:, sel]
+
+    def update(self, x: torch.Tensor, y_model: torch.Tensor) -> float:
+        """Condition on the model-space observation ``y_model`` at action ``x``; returns log p(y)."""
+        from ..filters import update
+
+        x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
+        self.last_action = x.clone()
+        if self.bias is None:
+            upd = update(self.state, self.model, y_model, x, moments=self._exact)
+            self.state = upd.filtered
+            return float(upd.log_likelihood)
+        st, acts, y_mean, S, C = self.predict_observation(x)
+        L = cholesky(S, name="innovation covariance", warn=False)
+        W = torch.linalg.solve_triangular(L, C.T, upper=False)  # (E, n)
+        z = torch.linalg.solve_triangular(L, (y_model - y_mean)[:, None], upper=False)[:, 0]
+        cov = st.cov - W.T @ W
+        self.state = Gaussian(st.mean + W.T @ z, 0.5 * (cov + cov.T))
+        self.actions = acts
+        return float(-0.5 * (z @ z) - torch.log(L.diagonal()).sum() - 0.5 * self.E * math.log(2 * math.pi))
+
+    def objective(self):
+        """I(θ; y | x) for the next action, with each candidate's grasp offset given the history."""
+        from ..active import InformationObjective
+
+        if self.bias is None:
+            return InformationObjective(self.gp, self.state.mean[:1], self.state.cov[:1, :1])
+        return BiasedInformationObjective(self)
+
+
+class BiasedInformationObjective:
+    """I(θ; y' | x) under the grasp-offset state, as a function of the action only (batched, differentiable)."""
+
+    def __init__(self, run: RunBelief):
+        st = run.state
+        self.partial = run.gp.partial_moments(st.mean[:1], st.cov[:1, :1], [0])
+        self.var_t = st.cov[0, 0]
+        self.belief_cov = st.cov[:1, :1]
+        self.bias = run.bias
+        self.E = E = run.E
+        self.K = K = run.num_blocks
+        self.adjust = run._adjust
+        self.actions = run.actions
+        if K:
+            self.Pinv = torch.linalg.inv(run._P())
+            self.C_tb = st.cov[0, 1:].reshape(K, E)  # Cov[θ, b_k]
+            self.C_bb = st.cov[1:, 1:].reshape(K, E, K, E)
+
+    def __call__(self, x: torch.Tensor) -> torch.Tensor:
+        m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E)
+        C_tf = m.cross_cov[..., 0, :]  # (..., E)
+        if self.K:
+            p = self.bias.rho(x.unsqueeze(-2), self.actions)  # (..., K)
+            a = p @ self.Pinv  # (..., K)
+            P_tb = a @ self.C_tb  # (..., E)
+            fresh = (1.0 - (a * p).sum(-1)).clamp_min(0.0)[..., None, None]
+            P_bb = torch.einsum("...k,kilj,...l->...ij", a, self.C_bb, a) + fresh * self.bias.bias_cov
+        else:
+            P_tb = torch.zeros_like(C_tf)
+            P_bb = self.bias.bias_cov.expand(*C_tf.shape[:-1], self.E, self.E)
+        K = P_tb.unsqueeze(-1) * (C_tf / self.var_t).unsqueeze(-2)  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
+        S = m.cov + self.adjust + P_bb + K + K.transpose(-1, -2)
+        C = (C_tf + P_tb).unsqueeze(-1)  # (..., E, 1)
+        L = cholesky(0.5 * (S + S.transpose(-1, -2)), name="S", warn=False)
+        r = torch.linalg.solve_triangular(L, C, upper=False)[..., 0].pow(2).sum(-1) / self.var_t
+        return -0.5 * torch.log1p(-r.clamp_max(1 - 1e-15))
+
+
+def whitening_of(gp) -> NoiseWhitening | None:
+    tr = gp.meta.get("observation_transform") or {}
+    w = tr.get("whitening")
+    return None if w is None else NoiseWhitening.from_meta(w)
+
+
+def grasp_bias_of(gp) -> GraspBias | None:
+    d = gp.meta.get("grasp_bias")
+    return None if d is None else GraspBias.from_meta(d, gp.output_dim)

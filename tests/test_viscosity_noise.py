@@ -1,0 +1,211 @@
+"""The viscosity noise model (bayesense.experiments.viscosity_noise).
+
+References:
+* whitening: a synthetic data set with known per-action noise s.d.; the estimate's relative error
+  is bounded by the chi-square spread of a pooled variance (derived below);
+* the grasp-offset covariogram: residuals drawn from the model itself, the fitted offset variance
+  within 5 standard errors of the truth;
+* the run belief's moments of the next observation: Monte Carlo over the joint of θ, the stored
+  offsets, the GP's predictive and the white noise (5 standard errors);
+* the biased information objective equals the Gaussian MI computed from those moments;
+* the update equals a dense Gaussian conditioning of the joint [state, y].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from bayesense.errors import ConfigError, ModelFileError
+from bayesense.experiments.viscosity_noise import (
+    BiasedInformationObjective,
+    GraspBias,
+    NoiseWhitening,
+    RunBelief,
+    estimate_grasp_bias,
+    estimate_whitening,
+)
+from bayesense.models import fit_gp
+
+F64 = torch.float64
+LO, HI = (0.3, -25.0), (1.1, 25.0)
+
+
+def test_whitening_recovers_a_known_noise_level_and_round_trips():
+    rng = np.random.default_rng(11)
+    f = np.linspace(LO[0], HI[0], 13)
+    a = np.linspace(LO[1], HI[1], 13)
+    F, A = np.meshgrid(f, a, indexing="ij")
+    acts = np.repeat(np.column_stack([F.ravel(), A.ravel()]), 6, axis=0)  # 6 repeats per action
+    theta = np.zeros(acts.shape[0])
+    s_true = 0.05 + 0.6 * np.exp(-((acts[:, 0] - 0.3) / 0.3) ** 2)  # noisy at low f, as the rig
+    E = 11
+    Y = 0.2 * np.sin(3 * acts[:, :1] + np.arange(E)) + s_true[:, None] * rng.standard_normal((acts.shape[0], E))
+    w = estimate_whitening(theta, acts, Y, LO, HI, smooth_cells=0.0)
+    s_hat = w.scale(acts)
+    # pooled variance per node: 5 dof x 11 outputs = 55 dof; sd of log s^2 ~ sqrt(2/55); 5 sd on log s
+    tol = 5 * 0.5 * math.sqrt(2 / 55)
+    assert np.max(np.abs(np.log(s_hat / s_true))) <= tol
+    Yw = w.apply(Y, acts)
+    np.testing.assert_allclose(w.invert(Yw, acts), Y, rtol=0, atol=1e-12)
+    # meta round trip, and a broken entry is refused
+    w2 = NoiseWhitening.from_meta(w.to_meta())
+    np.testing.assert_array_equal(w2.scale(acts), s_hat)
+    bad = w.to_meta()
+    bad["log_scale"] = bad["log_scale"][:3]
+    with pytest.raises(ModelFileError):
+        NoiseWhitening.from_meta(bad)
+    # too few repeated groups: no whitening
+    assert estimate_whitening(theta[:10], acts[::6][:10], Y[:10], LO, HI) is None
+
+
+def _sample_sessions(bias: GraspBias, n_sessions: int, per: int, rng):
+    E = bias.noise_cov.shape[0]
+    Lb = np.linalg.cholesky(bias.bias_cov.numpy())
+    Lw = np.linalg.cholesky(bias.white_cov.numpy())
+    R, acts, groups = [], [], []
+    ls = np.asarray(bias.lengthscale)
+    for g in range(n_sessions):
+        x = np.column_stack([rng.uniform(LO[0], HI[0], per), rng.uniform(LO[1], HI[1], per)])
+        d = (x[:, None, :] - x[None, :, :]) / ls
+        P = np.exp(-0.5 * (d**2).sum(-1)) + 1e-9 * np.eye(per)
+        Lp = np.linalg.cholesky(P)
+        B = Lp @ rng.standard_normal((per, E)) @ Lb.T  # Cov = P ⊗ Σ_b
+        W = rng.standard_normal((per, E)) @ Lw.T
+        R.append(B + W)
+        acts.append(x)
+        groups.append(np.full(per, g))
+    return np.vstack(R), np.vstack(acts), np.concatenate(groups)
+
+
+def test_grasp_bias_fit_recovers_the_model():
+    E = 3
+    N = np.array([[1.0, 0.4, 0.0], [0.4, 1.0, 0.3], [0.0, 0.3, 1.0]])
+    Sb = 0.4 * N
+    truth = GraspBias(torch.tensor(N, dtype=F64), torch.tensor(Sb, dtype=F64), (0.08, 5.0))
+    rng = np.random.default_rng(3)
+    R, acts, groups = _sample_sessions(truth, 600, 13, rng)
+    fit, info = estimate_grasp_bias(R, acts, groups, noise_var=1.0)
+    # the fitted mean offset variance: pair products of close pairs; SE from the spread of the
+    # per-session estimates is ~0.02 here (600 sessions); 5 SE
+    assert abs(info["mean_bias_var"] - 0.4) <= 0.1
+    assert 0.04 <= fit.lengthscale[0] <= 0.16 and 2.5 <= fit.lengthscale[1] <= 10.0
+    # noise_cov keeps the GP's level (mean diag = noise_var) and the measured correlation
+    assert float(fit.noise_cov.diagonal().mean()) == pytest.approx(1.0, rel=1e-12)
+    assert float(fit.noise_cov[0, 1]) == pytest.approx(0.4, abs=0.05)
+    # 0 <= bias_cov < noise_cov
+    assert float(torch.linalg.eigvalsh(fit.bias_cov).min()) >= -1e-12
+    assert float(torch.linalg.eigvalsh(fit.white_cov).min()) > 0
+    GraspBias.from_meta(fit.to_meta(), E)  # valid
+    with pytest.raises(ModelFileError):
+        GraspBias.from_meta({**fit.to_meta(), "bias_cov": (2 * fit.noise_cov).tolist()}, E)
+    with pytest.raises(ConfigError):
+        estimate_grasp_bias(R[:5], acts[:5], np.arange(5), 1.0)  # no session with two recordings
+
+
+@pytest.fixture(scope="module")
+def biased_gp():
+    """A small sensor-like GP over [θ, f, φ] with E=3 outputs and a noise model in its meta."""
+    gen = torch.Generator().manual_seed(5)
+    n = 300
+    X = torch.stack([torch.rand(n, generator=gen, dtype=F64) * 3,
+                     0.3 + 0.8 * torch.rand(n, generator=gen, dtype=F64),
+                     -25 + 50 * torch.rand(n, generator=gen, dtype=F64)], 1)
+    Y = torch.stack([torch.sin(X[:, 0] * 2 * X[:, 1]), torch.cos(X[:, 0]) * X[:, 2] / 25, X[:, 0] * X[:, 1]], 1)
+    Y = Y + 0.1 * torch.randn(Y.shape, generator=gen, dtype=F64)
+    gp = fit_gp(X, Y, kind="exact", seed=0, max_rounds=4)
+    nv = float(gp.params.noise_var)
+    N = nv * torch.tensor([[1.0, 0.3, 0.1], [0.3, 1.0, 0.2], [0.1, 0.2, 1.0]], dtype=F64)
+    bias = GraspBias(N, 0.5 * N, (0.1, 8.0))
+    gp.meta = {**gp.meta, "grasp_bias": bias.to_meta()}
+    return gp
+
+
+def _history(gp, actions, ys=None):
+    rb = RunBelief(gp, (1.5, 0.6))
+    for i, x in enumerate(actions):
+        x = torch.tensor(x, dtype=F64)
+        y = torch.tensor(ys[i], dtype=F64) if ys is not None else rb.predict_observation(x)[2]
+        rb.update(x, y + 0.05)
+    return rb
+
+
+HISTORY = [(0.6, 0.0), (0.9, 10.0), (0.92, 12.0), (0.6, 0.0)]  # the last one repeats the first
+
+
+def test_predicted_observation_moments_match_monte_carlo(biased_gp):
+    gp = biased_gp
+    rb = _history(gp, HISTORY)
+    assert rb.num_blocks == 3  # the repeat reused its block
+    E = 3
+    for x in ((0.9, 11.0), (0.6, 0.0), (1.05, -20.0)):
+        st, acts, ym, S, C = rb.predict_observation(torch.tensor(x, dtype=F64))
+        k = int(torch.argmin(((acts - torch.tensor(x, dtype=F64)) ** 2).sum(-1)))
+        gen = torch.Generator().manual_seed(17)
+        M = 200_000
+        Ls = torch.linalg.cholesky(st.cov + 1e-12 * torch.eye(st.cov.shape[0], dtype=F64))
+        s = st.mean + torch.randn(M, st.cov.shape[0], generator=gen, dtype=F64) @ Ls.T
+        z = torch.cat([s[:, :1], torch.tensor(x, dtype=F64).expand(M, 2)], 1)
+        fm, fv = gp.predict(z)  # predictive incl. the GP's noise
+        latent = (fv - gp.params.noise_var).clamp_min(0).reshape(M, -1)  # (M, 1) or (M, E)
+        f = fm + latent.sqrt() * torch.randn(M, E, generator=gen, dtype=F64)
+        Lw = torch.linalg.cholesky(rb.bias.white_cov)
+        y = f + s[:, 1 + k * E:1 + (k + 1) * E] + torch.randn(M, E, generator=gen, dtype=F64) @ Lw.T
+        ybar = y.mean(0)
+        se_m = y.std(0) / math.sqrt(M)
+        assert torch.all((ybar - ym).abs() <= 5 * se_m)
+        yc, sc = y - ybar, s - s.mean(0)
+        Smc = yc.T @ yc / (M - 1)
+        Cmc = sc.T @ yc / (M - 1)
+        se_S = (yc.unsqueeze(-1) * yc.unsqueeze(-2)).std(0) / math.sqrt(M)
+        se_C = (sc.unsqueeze(-1) * yc.unsqueeze(-2)).std(0) / math.sqrt(M)
+        assert torch.all((Smc - S).abs() <= 5 * se_S + 1e-12)
+        assert torch.all((Cmc - C).abs() <= 5 * se_C + 1e-12)
+
+
+def test_update_is_gaussian_conditioning_and_objective_is_its_mi(biased_gp):
+    gp = biased_gp
+    rb = _history(gp, HISTORY[:3])
+    obj = rb.objective()
+    assert isinstance(obj, BiasedInformationObjective)
+    xs = torch.tensor([[0.9, 11.0], [0.6, 0.0], [1.05, -20.0], [0.3, 25.0]], dtype=F64)
+    vals = obj(xs)
+    for x, v in zip(xs, vals, strict=True):
+        st, _, ym, S, C = rb.predict_observation(x)
+        Ct = C[:1]
+        mi = -0.5 * torch.log1p(-(Ct @ torch.linalg.solve(S, Ct.T))[0, 0] / st.cov[0, 0])
+        # the objective uses an explicit inverse of the offsets' correlation matrix (jitter 1e-9, so a
+        # condition number up to ~1e9 for near-repeats): agreement to ~cond * eps
+        assert float(v) == pytest.approx(float(mi), rel=1e-6, abs=1e-12)
+    # differentiable in the action
+    x = xs[:1].clone().requires_grad_(True)
+    obj(x).sum().backward()
+    assert torch.isfinite(x.grad).all()
+    # update = dense conditioning of the joint Gaussian [state, y]
+    x = xs[2]
+    st, acts, ym, S, C = rb.predict_observation(x)
+    y = ym + torch.tensor([0.3, -0.2, 0.1], dtype=F64)
+    rb.update(x, y)
+    G = torch.linalg.solve(S, C.T).T
+    torch.testing.assert_close(rb.state.mean, st.mean + G @ (y - ym), rtol=0, atol=1e-10)
+    torch.testing.assert_close(rb.state.cov, st.cov - G @ C.T, rtol=0, atol=1e-10)
+
+
+def test_repeating_an_action_has_diminishing_information(biased_gp):
+    """With a persistent offset, the second look at the same action is worth less than a fresh one."""
+    gp = biased_gp
+    x = torch.tensor([[0.9, 10.0]], dtype=F64)
+    rb = RunBelief(gp, (1.5, 0.6))
+    first = float(rb.objective()(x))
+    rb.update(x[0], rb.predict_observation(x[0])[2])
+    again = float(rb.objective()(x))
+    # reference: the same belief but with the offset forgotten (independent noise)
+    rb2 = RunBelief(gp, (1.5, 0.6))
+    rb2.update(x[0], rb2.predict_observation(x[0])[2])
+    rb2.actions = torch.zeros(0, 2, dtype=F64)
+    rb2.state = rb2.theta
+    fresh = float(rb2.objective()(x))
+    assert again < fresh < first
