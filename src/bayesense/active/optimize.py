@@ -23,17 +23,21 @@ import torch
 from .box import ActionBox
 
 
-def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 3, max_points: int = 33) -> tuple[int, ...]:
-    """Scoring-grid size per action dim: about one point per GP lengthscale across the box.
+def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 3, max_points: int = 33,
+                     per_lengthscale: float = 2.0) -> tuple[int, ...]:
+    """Scoring-grid size per action dim: ``per_lengthscale`` points per GP lengthscale across the box.
 
     An SE-kernel GP cannot vary much within a lengthscale, so a grid with one point per lengthscale
     cannot step over an informative region entirely; gradient ascent then refines the best ones.
+    Two per lengthscale (the default) also separate neighbouring local maxima of the MI: on the
+    viscosity benchmark beliefs one per lengthscale reached 98.2 % of the 201×201 grid maximum at
+    worst, two reached 99.5 %.
     """
     ls = gp.params.lengthscale
     dims = list(range(gp.input_dim - box.dim, gp.input_dim)) if action_dims is None else list(action_dims)
     out = []
     for d, lo, hi in zip(dims, box.lower, box.upper, strict=True):
-        n = math.ceil((hi - lo) / float(ls[d])) + 1
+        n = math.ceil(per_lengthscale * (hi - lo) / float(ls[d])) + 1
         out.append(int(min(max(n, min_points), max_points)))
     return tuple(out)
 

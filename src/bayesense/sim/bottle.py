@@ -108,7 +108,7 @@ features :func:`~bayesense.features.tactile.stabilize_features`) the between-gra
 bin, averaged over the bins, was 0.21 (water) / 0.13 (oil) at ±1.5 texels, 0.15 / 0.11 at ±0.5,
 0.10 / 0.08 at ±0.25 and 0.11 / 0.07 at 0, against within-grasp s.d. 0.09–0.14; pad forces, the
 proximal share, gain spread and drift each moved it by ≤ 0.02. A run keeps one grasp, so this part
-of the error repeats from step to step (the filter treats steps as independent).
+of the error repeats from step to step (the estimator models it: :mod:`bayesense.experiments.viscosity_noise`).
 
 **Where the liquids separate (measured with the earlier ±1.5-texel grasp jitter, a new grasp per
 recording, 16 per liquid and action, 9×7 grid over the box).** d′ = between-liquid feature distance / pooled
