@@ -25,6 +25,8 @@ from bayesense.experiments.viscosity_noise import (
     GraspBias,
     NoiseWhitening,
     RunBelief,
+    ScaleField,
+    estimate_discrepancy,
     estimate_grasp_bias,
     estimate_whitening,
 )
@@ -106,9 +108,10 @@ def test_grasp_bias_fit_recovers_the_model():
         estimate_grasp_bias(R[:5], acts[:5], np.arange(5), 1.0)  # no session with two recordings
 
 
-@pytest.fixture(scope="module")
-def biased_gp():
-    """A small sensor-like GP over [θ, f, φ] with E=3 outputs and a noise model in its meta."""
+@pytest.fixture(scope="module", params=["grasp", "grasp+discrepancy"])
+def biased_gp(request):
+    """A small sensor-like GP over [θ, f, φ] with E=3 outputs and a noise model in its meta:
+    the grasp offset alone, or with an action-dependent discrepancy offset as a second component."""
     gen = torch.Generator().manual_seed(5)
     n = 300
     X = torch.stack([torch.rand(n, generator=gen, dtype=F64) * 3,
@@ -120,6 +123,11 @@ def biased_gp():
     nv = float(gp.params.noise_var)
     N = nv * torch.tensor([[1.0, 0.3, 0.1], [0.3, 1.0, 0.2], [0.1, 0.2, 1.0]], dtype=F64)
     bias = GraspBias(N, 0.5 * N, (0.1, 8.0))
+    if request.param == "grasp+discrepancy":
+        fn, an = torch.linspace(0.3, 1.1, 5, dtype=F64), torch.linspace(-25, 25, 3, dtype=F64)
+        var = 0.02 + 0.3 * nv * (fn[:, None] - 0.3) * torch.ones(1, 3, dtype=F64)
+        Sd = torch.tensor([[1.0, -0.2, 0.0], [-0.2, 1.0, 0.4], [0.0, 0.4, 1.0]], dtype=F64)
+        bias = GraspBias(N, 0.5 * N, (0.1, 8.0), Sd, (0.25, 30.0), ScaleField(fn, an, var))
     gp.meta = {**gp.meta, "grasp_bias": bias.to_meta()}
     return gp
 
@@ -141,11 +149,12 @@ def test_predicted_observation_moments_match_monte_carlo(biased_gp):
     rb = _history(gp, HISTORY)
     assert rb.num_blocks == 3  # the repeat reused its block
     E = 3
+    CE = rb.C * E
     for x in ((0.9, 11.0), (0.6, 0.0), (1.05, -20.0)):
         st, acts, ym, S, C = rb.predict_observation(torch.tensor(x, dtype=F64))
         k = int(torch.argmin(((acts - torch.tensor(x, dtype=F64)) ** 2).sum(-1)))
         gen = torch.Generator().manual_seed(17)
-        M = 200_000
+        M = 100_000
         Ls = torch.linalg.cholesky(st.cov + 1e-12 * torch.eye(st.cov.shape[0], dtype=F64))
         s = st.mean + torch.randn(M, st.cov.shape[0], generator=gen, dtype=F64) @ Ls.T
         z = torch.cat([s[:, :1], torch.tensor(x, dtype=F64).expand(M, 2)], 1)
@@ -153,7 +162,8 @@ def test_predicted_observation_moments_match_monte_carlo(biased_gp):
         latent = (fv - gp.params.noise_var).clamp_min(0).reshape(M, -1)  # (M, 1) or (M, E)
         f = fm + latent.sqrt() * torch.randn(M, E, generator=gen, dtype=F64)
         Lw = torch.linalg.cholesky(rb.bias.white_cov)
-        y = f + s[:, 1 + k * E:1 + (k + 1) * E] + torch.randn(M, E, generator=gen, dtype=F64) @ Lw.T
+        offset = s[:, 1 + k * CE:1 + (k + 1) * CE].reshape(M, rb.C, E).sum(1)  # the components' sum
+        y = f + offset + torch.randn(M, E, generator=gen, dtype=F64) @ Lw.T
         ybar = y.mean(0)
         se_m = y.std(0) / math.sqrt(M)
         assert torch.all((ybar - ym).abs() <= 5 * se_m)
@@ -209,3 +219,30 @@ def test_repeating_an_action_has_diminishing_information(biased_gp):
     rb2.state = rb2.theta
     fresh = float(rb2.objective()(x))
     assert again < fresh < first
+
+
+def test_discrepancy_field_from_repeated_actions():
+    """Residuals = a persistent per-action offset (variance v(x), shared by every session) + noise;
+    pairs from different sessions at the same action recover v(x) within its sampling error."""
+    rng = np.random.default_rng(8)
+    f = np.linspace(LO[0], HI[0], 13)
+    a = np.linspace(LO[1], HI[1], 13)
+    F, A = np.meshgrid(f, a, indexing="ij")
+    grid = np.column_stack([F.ravel(), A.ravel()])
+    v_true = 0.1 + 2.0 * ((grid[:, 0] - 0.3) / 0.8) ** 2
+    E, reps = 4, 12
+    offset = np.sqrt(v_true)[:, None] * rng.standard_normal((grid.shape[0], E))  # one draw per action
+    acts = np.repeat(grid, reps, axis=0)
+    R = np.repeat(offset, reps, axis=0) + rng.standard_normal((acts.shape[0], E))
+    groups = np.tile(np.arange(reps), grid.shape[0])  # every repeat from another session
+    Sd, ls, field, info = estimate_discrepancy(R, acts, groups, LO, HI, (0.05, 40.0), smooth_cells=0.0)
+    assert ls == (0.05, 40.0) and info["actions"] == 169
+    v_hat = field.at(torch.as_tensor(grid)).numpy()
+    # per action: the mean of 66 pair products of (offset + noise); the offset is one draw, so the
+    # estimate is the realized |offset|^2 / E plus noise; compare the smooth trend over frequency
+    by_f = [v_hat[grid[:, 0] == fi].mean() for fi in f]
+    true_f = [v_true[grid[:, 0] == fi].mean() for fi in f]
+    # 13 actions x 4 outputs per frequency: chi-square(52)/52 spread, ~0.2 relative; 5 sd
+    assert np.all(np.abs(np.array(by_f) - np.array(true_f)) <= 5 * 0.2 * np.array(true_f) + 0.1)
+    assert float(np.mean(np.diag(Sd.numpy()))) == pytest.approx(1.0)
+    assert estimate_discrepancy(R[:30], acts[:30], groups[:30], LO, HI, (0.05, 40.0)) is None

@@ -14,6 +14,7 @@ Protocol (SPEC §1, §3A):
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -104,6 +105,7 @@ def train_sensor_model(
     progress: Callable[[int], None] | None = None,
     whiten: bool = True,
     grasp_bias: bool = True,
+    discrepancy: bool = True,
 ) -> TrainResult:
     """Collect the paper's training set on the rig (or read ``data``) and fit the sensor model.
 
@@ -119,7 +121,10 @@ def train_sensor_model(
         progress: optional ``advance(n)`` callback.
         whiten: model the action-dependent noise level (:mod:`.viscosity_noise`, needs repeated
             (θ, action) rows; skipped when there are too few).
-        grasp_bias: fit the within-grasp error correlation (needs grasp sessions: the simulated rig).
+        grasp_bias: fit the within-grasp error correlation (needs grasp sessions: the simulated rig,
+            or a user table with a grasp column).
+        discrepancy: with ``grasp_bias``, also fit the model's error at an unseen liquid from
+            leave-one-liquid-out residuals of the interior training liquids (:func:`_discrepancy`).
 
     Choices within the paper's protocol (5070 recordings, 297 grid-initialized pseudo-inputs,
     shared hyperparameters, FITC and VFE compared on held-out NLL):
@@ -187,6 +192,11 @@ def train_sensor_model(
             resid = (Yt - gp.predict(Xt)[0]).numpy()
         gtrain = np.asarray(groups)[~vmask.numpy()]
         fit, bias_info = estimate_grasp_bias(resid, Xt[:, 1:].numpy(), gtrain, float(gp.params.noise_var), seed=seed)
+        if discrepancy:
+            disc = _discrepancy(gp, Xt, Yt, gtrain, seed)
+            if disc is not None:
+                Sd, lsd, field, bias_info["discrepancy"] = disc
+                fit = dataclasses.replace(fit, disc_cov=Sd, disc_lengthscale=lsd, disc_scale=field)
         bias_meta = fit.to_meta()
     gp.meta = {
         "experiment": EXPERIMENT,
@@ -209,6 +219,35 @@ def train_sensor_model(
         gp.meta["grasp_bias"] = bias_meta
         gp.meta["grasp_bias_fit"] = bias_info
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
+
+
+def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int):
+    """Leave-one-liquid-out residuals of the interior θ levels → the model-discrepancy offset.
+
+    Each interior training level (not the lowest or highest: an unseen liquid in the trained range
+    is an interpolation) is predicted by the model conditioned on the other levels only, with the
+    fitted hyperparameters and pseudo-inputs (:func:`bayesense.models.gp.build_params`); the
+    residuals go to :func:`.viscosity_noise.estimate_discrepancy`. None with fewer than 3 levels.
+    """
+    from ..models.gp import build_params
+    from .viscosity_noise import estimate_discrepancy
+
+    th = X[:, 0].numpy()
+    levels = np.unique(np.round(th, 9))
+    if levels.size < 3:
+        return None
+    R, A, G = [], [], []
+    for lv in levels[1:-1]:
+        m = np.abs(th - lv) < 1e-8
+        p = build_params(X[~m], Y[~m], gp.hyper, kind=gp.kind,
+                         inducing=gp.params.support if gp.kind != "exact" else None)
+        with torch.no_grad():
+            mu, _ = GP(p, gp.hyper, meta={}).predict(X[m])
+        R.append((Y[m] - mu).numpy())
+        A.append(X[m, 1:].numpy())
+        G.append(np.asarray(groups)[m])
+    ls = [float(v) for v in gp.params.lengthscale[1:]]
+    return estimate_discrepancy(np.vstack(R), np.vstack(A), np.concatenate(G), BOX.lower, BOX.upper, ls)
 
 
 def model_observation(gp: GP, features, action=None) -> torch.Tensor:

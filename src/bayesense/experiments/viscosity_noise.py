@@ -63,7 +63,7 @@ from ..gaussian import Gaussian, cholesky
 
 F64 = torch.float64
 
-__all__ = ["GraspBias", "NoiseWhitening", "RunBelief", "estimate_grasp_bias", "estimate_whitening"]
+__all__ = ["GraspBias", "NoiseWhitening", "RunBelief", "estimate_discrepancy", "estimate_grasp_bias", "estimate_whitening"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -185,6 +185,62 @@ def estimate_whitening(theta, actions, Y, box_lower, box_upper, nodes: tuple[int
 # 2. the grasp-bias state
 # ------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
+class ScaleField:
+    """A variance field over the action box on a node grid (bilinear in between, clamped outside)."""
+
+    f_nodes: torch.Tensor
+    a_nodes: torch.Tensor
+    var: torch.Tensor  # (nf, na), >= 0
+
+    def at(self, x: torch.Tensor) -> torch.Tensor:
+        """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""
+        def locate(nodes, v):
+            v = v.clamp(float(nodes[0]), float(nodes[-1]))
+            i = (torch.searchsorted(nodes, v.detach().contiguous(), right=True) - 1).clamp(0, nodes.numel() - 2)
+            return i, (v - nodes[i]) / (nodes[i + 1] - nodes[i])
+
+        i, u = locate(self.f_nodes, x[..., 0])
+        j, w = locate(self.a_nodes, x[..., 1])
+        V = self.var
+        return ((1 - u) * (1 - w) * V[i, j] + u * (1 - w) * V[i + 1, j] + (1 - u) * w * V[i, j + 1]
+                + u * w * V[i + 1, j + 1])
+
+    def to_meta(self) -> dict:
+        return {"f_nodes": self.f_nodes.tolist(), "a_nodes": self.a_nodes.tolist(), "var": self.var.tolist()}
+
+    @classmethod
+    def from_meta(cls, d: dict) -> ScaleField:
+        f = cls(torch.tensor(d["f_nodes"], dtype=F64), torch.tensor(d["a_nodes"], dtype=F64),
+                torch.tensor(d["var"], dtype=F64))
+        if not (f.f_nodes.ndim == 1 and f.a_nodes.ndim == 1 and f.f_nodes.numel() >= 2 and f.a_nodes.numel() >= 2
+                and f.var.shape == (f.f_nodes.numel(), f.a_nodes.numel()) and bool((f.var >= 0).all())
+                and bool((torch.diff(f.f_nodes) > 0).all() and (torch.diff(f.a_nodes) > 0).all())):
+            raise ValueError("scale field shapes or values")
+        return f
+
+
+@dataclass(frozen=True)
+class OffsetComponent:
+    r"""A persistent offset over the action: covariance :math:`v(x)^{1/2} v(x')^{1/2}
+ho(x, x')\,\Sigma`."""
+
+    cov: torch.Tensor  # (E, E) Σ
+    lengthscale: tuple[float, float]
+    scale: ScaleField | None = None  # v(x); None: 1
+
+    def var_at(self, x: torch.Tensor) -> torch.Tensor:
+        return torch.ones(x.shape[:-1], dtype=F64) if self.scale is None else self.scale.at(x)
+
+    def kernel(self, x: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+        """Scalar kernel between ``x`` ``(..., 2)`` and ``X`` ``(K, 2)`` → ``(..., K)``."""
+        ls = torch.as_tensor(self.lengthscale, dtype=F64)
+        k = torch.exp(-0.5 * ((x.unsqueeze(-2) - X) / ls).pow(2).sum(-1))
+        if self.scale is not None:
+            k = k * (self.scale.at(x).unsqueeze(-1) * self.scale.at(X)).clamp_min(0).sqrt()
+        return k
+
+
+@dataclass(frozen=True)
 class GraspBias:
     """The noise of the whitened features as a run sees it.
 
@@ -198,38 +254,60 @@ class GraspBias:
     noise_cov: torch.Tensor
     bias_cov: torch.Tensor
     lengthscale: tuple[float, float]
+    disc_cov: torch.Tensor | None = None
+    disc_lengthscale: tuple[float, float] | None = None
+    disc_scale: ScaleField | None = None
 
     @property
     def white_cov(self) -> torch.Tensor:
         return self.noise_cov - self.bias_cov
 
-    def rho(self, x: torch.Tensor, x_prev: torch.Tensor | None) -> torch.Tensor:
-        """Correlation of the offsets at ``x`` ``(..., 2)`` and ``x_prev`` ``(2,)`` (0 if no previous step)."""
+    @property
+    def components(self) -> list[OffsetComponent]:
+        """The persistent offsets: the grasp's, then the model discrepancy's (if fitted)."""
+        out = [OffsetComponent(self.bias_cov, self.lengthscale)]
+        if self.disc_cov is not None:
+            out.append(OffsetComponent(self.disc_cov, self.disc_lengthscale, self.disc_scale))
+        return out
+
+    def rho(self, x: torch.Tensor, x_prev: torch.Tensor | None, lengthscale=None) -> torch.Tensor:
+        """Correlation of the offsets at ``x`` ``(..., 2)`` and ``x_prev`` (0 if no previous step)."""
         if x_prev is None:
             return torch.zeros(x.shape[:-1], dtype=F64)
-        ls = torch.as_tensor(self.lengthscale, dtype=F64)
+        ls = torch.as_tensor(self.lengthscale if lengthscale is None else lengthscale, dtype=F64)
         return torch.exp(-0.5 * ((x - x_prev) / ls).pow(2).sum(-1))
 
     def to_meta(self) -> dict:
-        return {"noise_cov": self.noise_cov.tolist(), "bias_cov": self.bias_cov.tolist(),
-                "lengthscale": list(self.lengthscale)}
+        d = {"noise_cov": self.noise_cov.tolist(), "bias_cov": self.bias_cov.tolist(),
+             "lengthscale": list(self.lengthscale)}
+        if self.disc_cov is not None:
+            d.update({"disc_cov": self.disc_cov.tolist(), "disc_lengthscale": list(self.disc_lengthscale)})
+            if self.disc_scale is not None:
+                d["disc_scale"] = self.disc_scale.to_meta()
+        return d
 
     @classmethod
     def from_meta(cls, d: dict, E: int) -> GraspBias:
         try:
+            disc = d.get("disc_cov")
             g = cls(torch.tensor(d["noise_cov"], dtype=F64), torch.tensor(d["bias_cov"], dtype=F64),
-                    (float(d["lengthscale"][0]), float(d["lengthscale"][1])))
+                    (float(d["lengthscale"][0]), float(d["lengthscale"][1])),
+                    None if disc is None else torch.tensor(disc, dtype=F64),
+                    None if disc is None else (float(d["disc_lengthscale"][0]), float(d["disc_lengthscale"][1])),
+                    None if d.get("disc_scale") is None else ScaleField.from_meta(d["disc_scale"]))
         except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
             raise ModelFileError(f"the model's noise-model entry is malformed ({exc})") from exc
-        ok = (g.noise_cov.shape == (E, E) and g.bias_cov.shape == (E, E)
-              and bool(torch.isfinite(g.noise_cov).all() and torch.isfinite(g.bias_cov).all())
-              and all(math.isfinite(v) and v > 0 for v in g.lengthscale))
+        covs = [g.noise_cov, g.bias_cov] + ([] if g.disc_cov is None else [g.disc_cov])
+        lss = [g.lengthscale] + ([] if g.disc_cov is None else [g.disc_lengthscale])
+        ok = (all(c.shape == (E, E) and bool(torch.isfinite(c).all()) for c in covs)
+              and all(math.isfinite(v) and v > 0 for ls in lss for v in ls))
         if ok:
             ok = (float(torch.linalg.eigvalsh(g.white_cov).min()) > 0
-                  and float(torch.linalg.eigvalsh(g.bias_cov).min()) >= -1e-12)
+                  and float(torch.linalg.eigvalsh(g.bias_cov).min()) >= -1e-12
+                  and (g.disc_cov is None or float(torch.linalg.eigvalsh(g.disc_cov).min()) >= -1e-12))
         if not ok:
             raise ModelFileError(f"the model's noise-model entry is invalid: covariances must be {E}x{E}, "
-                                 "0 <= bias_cov < noise_cov, lengthscales > 0")
+                                 "0 <= bias_cov < noise_cov, disc_cov >= 0, lengthscales > 0")
         return g
 
 
@@ -311,22 +389,114 @@ def estimate_grasp_bias(residuals, actions, groups, noise_var: float, max_share:
     return fit, info
 
 
+def _covariogram(prod: np.ndarray, d: np.ndarray, lf_grid, la_grid):
+    best = None
+    for lf in lf_grid:
+        for la in la_grid:
+            k = np.exp(-0.5 * ((d[:, 0] / lf) ** 2 + (d[:, 1] / la) ** 2))
+            kk = float(k @ k)
+            if kk <= 0:
+                continue
+            v = max(float(prod @ k) / kk, 0.0)
+            sse = float(((prod - v * k) ** 2).sum())
+            if best is None or sse < best[0]:
+                best = (sse, v, float(lf), float(la))
+    return best[1:]
+
+
+def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengthscale,
+                         nodes: tuple[int, int] = (13, 13), smooth_cells: float = 0.7, min_groups: int = 20):
+    r"""The model's error at a liquid it was not trained on, as a persistent, action-dependent offset.
+
+    ``residuals`` are leave-one-liquid-out residuals: a liquid's recordings against the model
+    conditioned on the *other* liquids only (same hyperparameters and pseudo-inputs). Two recordings
+    of the same action from *different* grasp sessions share no grasp offset, so the mean of their
+    residual products is the part that persists for that liquid at that action whatever the grasp:
+    the model's interpolation error between its training liquids, including what their different
+    densities (fill heights) do to the slosh mode. It is large near the drive harmonics' resonance
+    and small elsewhere, so its variance is a field :math:`v(x)` over the action box (per node of a
+    grid, smoothed, clipped at 0); its shape across outputs :math:`\Sigma_d` (mean diagonal 1) is the
+    mean of the same products as matrices, and it varies over the action like the model does
+    (``lengthscale``: the GP's action lengthscales).
+
+    Returns:
+        ``(Σ_d, lengthscale, ScaleField, info)``, or None without ``min_groups`` repeated actions.
+    """
+    from scipy.ndimage import gaussian_filter
+
+    R = np.asarray(residuals, float)
+    A = np.asarray(actions, float).reshape(-1, 2)
+    g = np.asarray(groups).reshape(-1)
+    key = np.round(A * 1e6).astype(np.int64)
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    nf, na = nodes
+    fn = np.linspace(box_lower[0], box_upper[0], nf)
+    an = np.linspace(box_lower[1], box_upper[1], na)
+    acc = np.zeros((nf, na))
+    cnt = np.zeros((nf, na))
+    M = np.zeros((R.shape[1], R.shape[1]))
+    n_pairs = 0
+    n_groups = 0
+    order = np.argsort(inv, kind="stable")
+    gs = inv[order]
+    starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
+    ends = np.r_[starts[1:], gs.size]
+    for s0, e0 in zip(starts, ends, strict=True):
+        rows = order[s0:e0]
+        if rows.size < 2:
+            continue
+        i, j = np.triu_indices(rows.size, 1)
+        ok = g[rows[i]] != g[rows[j]]
+        if not ok.any():
+            continue
+        ri, rj = R[rows[i[ok]]], R[rows[j[ok]]]
+        f, a = A[rows[0]]
+        u = int(np.clip(np.rint((f - fn[0]) / (fn[1] - fn[0])), 0, nf - 1))
+        v = int(np.clip(np.rint((a - an[0]) / (an[1] - an[0])), 0, na - 1))
+        acc[u, v] += (ri * rj).mean(1).sum()
+        cnt[u, v] += ok.sum()
+        M += ri.T @ rj
+        n_pairs += int(ok.sum())
+        n_groups += 1
+    if n_groups < min_groups:
+        return None
+    filled = cnt > 0
+    var = np.full((nf, na), np.nan)
+    var[filled] = acc[filled] / cnt[filled]
+    if not filled.all():
+        I, J = np.nonzero(filled)
+        for i, j in zip(*np.nonzero(~filled), strict=True):
+            k = np.argmin((I - i) ** 2 + (J - j) ** 2)
+            var[i, j] = var[I[k], J[k]]
+    var = np.maximum(gaussian_filter(var, smooth_cells, mode="nearest"), 0.0)
+    Sd = _psd_clip(M / n_pairs)
+    Sd = Sd / max(float(np.mean(np.diag(Sd))), 1e-300)
+    field = ScaleField(torch.tensor(fn, dtype=F64), torch.tensor(an, dtype=F64), torch.tensor(var, dtype=F64))
+    info = {"pairs": n_pairs, "actions": n_groups, "var_mean": float(var.mean()), "var_max": float(var.max()),
+            "lengthscale": [float(v) for v in lengthscale]}
+    return torch.tensor(Sd, dtype=F64), (float(lengthscale[0]), float(lengthscale[1])), field, info
+
+
 # ------------------------------------------------------------------------------------------------
-# the run's belief over [θ, b(x_1), ..., b(x_K)] and its updates
+# the run's belief over [θ, offsets at x_1, ..., offsets at x_K] and its updates
 # ------------------------------------------------------------------------------------------------
-REUSE_RHO = 0.999  # an action this correlated with a visited one reuses that action's offset
+REUSE_RHO = 0.999  # an action this correlated with a visited one reuses that action's offsets
 
 
 class RunBelief:
-    r"""The belief of one estimation run over θ and, when the model has a noise model, the grasp offsets.
+    r"""The belief of one estimation run over θ and, when the model has a noise model, the offsets.
 
-    The state is :math:`[\theta, b(x_1), \dots, b(x_K)]`, one offset block per distinct action
-    visited (an action with correlation ≥ :data:`REUSE_RHO` to a visited one reuses its block).
-    Under the prior the blocks are jointly Gaussian with covariance :math:`\rho(x_i, x_j)\,\Sigma_b`,
-    so a new action's offset is the linear combination :math:`a^\top b` of the stored ones plus an
-    independent part of covariance :math:`(1 - p^\top P^{-1} p)\Sigma_b`
-    (:math:`p_k = \rho(x, x_k)`, :math:`P_{kl} = \rho(x_k, x_l)`, :math:`a = P^{-1}p`): appending it
-    keeps every moment exact.
+    The state is :math:`[\theta, o(x_1), \dots, o(x_K)]`, one block per distinct action visited
+    (an action with correlation ≥ :data:`REUSE_RHO` to a visited one reuses its block). A block
+    holds the offset of every persistent component :math:`c` (the grasp's, and the model's
+    discrepancy when the model has one) at that action, :math:`o(x) = [b_1(x), \dots, b_C(x)]`, and
+    the observation sees their sum. Under the prior each component is a Gaussian process over the
+    action with covariance :math:`\rho_c(x_i, x_j)\,\Sigma_c`, independent of the others, so a new
+    action's component is the linear combination :math:`a_c^\top b_c` of its stored values plus an
+    independent part of covariance :math:`(1 - p_c^\top P_c^{-1} p_c)\Sigma_c`
+    (:math:`p_{c,k} = \rho_c(x, x_k)`, :math:`P_{c,kl} = \rho_c(x_k, x_l)`, :math:`a_c = P_c^{-1}p_c`):
+    appending it keeps every moment exact.
 
     Args:
         gp: the sensor model (its meta says whether to whiten and which noise model to use).
@@ -345,10 +515,13 @@ class RunBelief:
         static = linear_gaussian(torch.eye(1, dtype=F64), torch.zeros(1, 1, dtype=F64))
         self.model = StateSpaceModel(static, self._theta_obs)
         self.state = Gaussian(torch.tensor([pm], dtype=F64), torch.tensor([[pv]], dtype=F64))
-        self.actions = torch.zeros(0, 2, dtype=F64)  # visited actions, one per offset block
+        self.actions = torch.zeros(0, 2, dtype=F64)  # visited actions, one block each
+        self.last_action: torch.Tensor | None = None
         if self.bias is not None:
             self._adjust = self.bias.white_cov - gp.params.noise_var * torch.eye(self.E, dtype=F64)
-        self.last_action: torch.Tensor | None = None
+            self.comps = self.bias.components
+            self.C = len(self.comps)
+            self._H = torch.cat([torch.eye(self.E, dtype=F64)] * self.C, dim=1)  # (E, C E): sum of components
 
     @property
     def theta(self) -> Gaussian:
@@ -359,33 +532,61 @@ class RunBelief:
     def num_blocks(self) -> int:
         return self.actions.shape[0]
 
-    def _P(self) -> torch.Tensor:
+    def comp_index(self, c: int, K: int | None = None) -> torch.Tensor:
+        """State indices of component ``c`` over the stored blocks, block-major ``(K E,)``."""
+        K = self.num_blocks if K is None else K
+        E, CE = self.E, self.C * self.E
+        base = 1 + torch.arange(K) * CE + c * E
+        return (base[:, None] + torch.arange(E)[None, :]).reshape(-1)
+
+    def _scale_at_actions(self, c: int) -> torch.Tensor:
+        key = (c, self.num_blocks)
+        cache = self.__dict__.setdefault("_scale_cache", {})
+        if key not in cache:
+            cache[key] = self.comps[c].scale.at(self.actions)
+        return cache[key]
+
+    def P(self, c: int) -> torch.Tensor:
+        """Prior kernel matrix of component ``c`` over the stored actions (with 1e-9 jitter)."""
         X = self.actions
-        ls = torch.as_tensor(self.bias.lengthscale, dtype=F64)
-        d = (X[:, None, :] - X[None, :, :]) / ls
-        return torch.exp(-0.5 * d.pow(2).sum(-1)) + 1e-9 * torch.eye(X.shape[0], dtype=F64)
+        return self.comps[c].kernel(X, X) + 1e-9 * torch.eye(X.shape[0], dtype=F64)
 
     def _with_block(self, x: torch.Tensor) -> tuple[Gaussian, torch.Tensor, int]:
         """The state with the offset block of action ``x`` (appended if new), the actions, the block index."""
-        K, E = self.num_blocks, self.E
+        K, E, C = self.num_blocks, self.E, self.C
         m, P = self.state.mean, self.state.cov
-        if K:
-            p = self.bias.rho(x, self.actions)  # (K,)
-            k = int(torch.argmax(p))
-            if float(p[k]) >= REUSE_RHO:
-                return self.state, self.actions, k
-            a = torch.linalg.solve(self._P(), p)  # (K,)
-            A = torch.kron(a[None, :], torch.eye(E, dtype=F64))  # (E, K E): b(x) = A b_stored + fresh
-            idx = slice(1, 1 + K * E)
-            m_new = A @ m[idx]
-            C_new = P[:, idx] @ A.T  # (n, E)
-            V_new = A @ P[idx, idx] @ A.T + max(0.0, 1.0 - float(a @ p)) * self.bias.bias_cov
-        else:
-            m_new = torch.zeros(E, dtype=F64)
-            C_new = torch.zeros(m.shape[0], E, dtype=F64)
-            V_new = self.bias.bias_cov.clone()
         n = m.shape[0]
-        P2 = torch.zeros(n + E, n + E, dtype=F64)
+        if K:
+            rho = [self.bias.rho(x, self.actions, comp.lengthscale) for comp in self.comps]
+            k = int(torch.argmax(rho[0]))
+            if min(float(r[k]) for r in rho) >= REUSE_RHO:
+                return self.state, self.actions, k
+            mb = m[1:].reshape(K, C, E)  # views of the stored blocks: [block, component, output]
+            Pxb = P[:, 1:].reshape(n, K, C, E)
+            Pbb = P[1:, 1:].reshape(K, C, E, K, C, E)
+            As, fresh = [], []
+            for c, comp in enumerate(self.comps):
+                if comp.scale is None:
+                    p, vx = rho[c], 1.0
+                else:
+                    vx = comp.scale.at(x)
+                    p = rho[c] * (vx * self._scale_at_actions(c)).clamp_min(0).sqrt()
+                a = torch.linalg.solve(self.P(c), p)  # (K,)
+                As.append(a)
+                fresh.append(max(0.0, float(vx) - float(a @ p)))
+            m_new = torch.cat([As[c] @ mb[:, c, :] for c in range(C)])
+            C_new = torch.cat([Pxb[:, :, c, :].transpose(1, 2) @ As[c] for c in range(C)], dim=1)
+            V_new = torch.zeros(C * E, C * E, dtype=F64)
+            for c in range(C):
+                for d in range(C):
+                    T = (As[c] @ Pbb[:, c, :, :, d, :].reshape(K, -1)).reshape(E, K, E)  # Σ_k a_k P[k, i, l, j]
+                    V_new[c * E:(c + 1) * E, d * E:(d + 1) * E] = T.transpose(1, 2) @ As[d]
+                V_new[c * E:(c + 1) * E, c * E:(c + 1) * E] += fresh[c] * self.comps[c].cov
+        else:
+            m_new = torch.zeros(C * E, dtype=F64)
+            C_new = torch.zeros(n, C * E, dtype=F64)
+            V_new = torch.block_diag(*[comp.var_at(x) * comp.cov for comp in self.comps])
+        P2 = torch.zeros(n + C * E, n + C * E, dtype=F64)
         P2[:n, :n] = P
         P2[:n, n:] = C_new
         P2[n:, :n] = C_new.T
@@ -400,14 +601,15 @@ class RunBelief:
         """
         x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
         st, acts, k = self._with_block(x)
-        E = self.E
+        CE = self.C * self.E
         m, P = st.mean, st.cov
-        sel = slice(1 + k * E, 1 + (k + 1) * E)
+        sel = slice(1 + k * CE, 1 + (k + 1) * CE)
+        H = self._H
         mo = self._theta_obs.moments(m[:1], P[:1, :1], x)  # f's moments under the θ marginal
         C_sf = P[:, :1] @ (mo.cross_cov / P[0, 0])  # (n, E) Cov[s, f] by Gaussian conditioning on θ
-        Kbf = C_sf[sel]  # Cov[b_k, f]
-        S = mo.cov + self._adjust + P[sel, sel] + Kbf + Kbf.T
-        return st, acts, mo.mean + m[sel], 0.5 * (S + S.T), C_sf + P[:, sel]
+        Kbf = H @ C_sf[sel]  # Cov[sum of offsets, f]
+        S = mo.cov + self._adjust + H @ P[sel, sel] @ H.T + Kbf + Kbf.T
+        return st, acts, mo.mean + H @ m[sel], 0.5 * (S + S.T), C_sf + P[:, sel] @ H.T
 
     def update(self, x: torch.Tensor, y_model: torch.Tensor) -> float:
         """Condition on the model-space observation ``y_model`` at action ``x``; returns log p(y)."""
@@ -429,7 +631,7 @@ class RunBelief:
         return float(-0.5 * (z @ z) - torch.log(L.diagonal()).sum() - 0.5 * self.E * math.log(2 * math.pi))
 
     def objective(self):
-        """I(θ; y | x) for the next action, with each candidate's grasp offset given the history."""
+        """I(θ; y | x) for the next action, with each candidate's offsets given the history."""
         from ..active import InformationObjective
 
         if self.bias is None:
@@ -438,7 +640,7 @@ class RunBelief:
 
 
 class BiasedInformationObjective:
-    """I(θ; y' | x) under the grasp-offset state, as a function of the action only (batched, differentiable)."""
+    """I(θ; y' | x) under the offset state, as a function of the action only (batched, differentiable)."""
 
     def __init__(self, run: RunBelief):
         st = run.state
@@ -446,27 +648,41 @@ class BiasedInformationObjective:
         self.var_t = st.cov[0, 0]
         self.belief_cov = st.cov[:1, :1]
         self.bias = run.bias
+        self.comps = run.comps
         self.E = E = run.E
         self.K = K = run.num_blocks
         self.adjust = run._adjust
         self.actions = run.actions
+        C = run.C
         if K:
-            self.Pinv = torch.linalg.inv(run._P())
-            self.C_tb = st.cov[0, 1:].reshape(K, E)  # Cov[θ, b_k]
-            self.C_bb = st.cov[1:, 1:].reshape(K, E, K, E)
+            idx = torch.cat([run.comp_index(c) for c in range(C)])  # component-major, then block, then output
+            self.Pinv = [torch.linalg.inv(run.P(c)) for c in range(C)]
+            self.C_tb = st.cov[0, idx].reshape(C * K, E)  # Cov[θ, b_c(x_k)]
+            self.C_bb = st.cov[idx][:, idx].reshape(C * K, E * C * K * E)  # rows: (c, k); cols: (i, d, l, j)
+            self.sX = [None if comp.scale is None else comp.scale.at(self.actions) for comp in self.comps]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E)
         C_tf = m.cross_cov[..., 0, :]  # (..., E)
         if self.K:
-            p = self.bias.rho(x.unsqueeze(-2), self.actions)  # (..., K)
-            a = p @ self.Pinv  # (..., K)
+            a, fresh = [], 0.0
+            for c, comp in enumerate(self.comps):
+                p = self.bias.rho(x.unsqueeze(-2), self.actions, comp.lengthscale)  # (..., K)
+                if comp.scale is None:
+                    vx = 1.0
+                else:
+                    vx = comp.scale.at(x)
+                    p = p * (vx.unsqueeze(-1) * self.sX[c]).clamp_min(0).sqrt()
+                a.append(p @ self.Pinv[c])
+                fresh = fresh + (vx - (a[c] * p).sum(-1)).clamp_min(0.0)[..., None, None] * comp.cov
+            a = torch.cat(a, dim=-1)  # (..., C K)
             P_tb = a @ self.C_tb  # (..., E)
-            fresh = (1.0 - (a * p).sum(-1)).clamp_min(0.0)[..., None, None]
-            P_bb = torch.einsum("...k,kilj,...l->...ij", a, self.C_bb, a) + fresh * self.bias.bias_cov
+            CK = a.shape[-1]
+            T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)  # Σ_k a_k C[k, i, l, j]
+            P_bb = (T * a[..., None, :, None]).sum(-2) + fresh
         else:
             P_tb = torch.zeros_like(C_tf)
-            P_bb = self.bias.bias_cov.expand(*C_tf.shape[:-1], self.E, self.E)
+            P_bb = sum(comp.var_at(x)[..., None, None] * comp.cov for comp in self.comps)
         K = P_tb.unsqueeze(-1) * (C_tf / self.var_t).unsqueeze(-2)  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
         S = m.cov + self.adjust + P_bb + K + K.transpose(-1, -2)
         C = (C_tf + P_tb).unsqueeze(-1)  # (..., E, 1)
