@@ -24,27 +24,32 @@ misses, measured on the simulated rig (and true of any re-grasped bottle):
    ≈ 0 for actions far apart). A filter that treats each step's error as independent becomes
    overconfident as soon as an action is repeated — and the MI-optimal action often is.
 
-   *Grasp-bias state* (:class:`GraspBias`): the filter's state is :math:`s = [\theta, b]`,
-   :math:`b \in \mathbb R^E` the grasp's offset of the (whitened) features at the current action,
-   with :math:`y' = f(\theta, x) + b + w`, :math:`b \sim \mathcal N(0, \sigma_b^2 I)` at the start
-   and :math:`w` the rest of the noise (:math:`\sigma_w^2 = \sigma^2 - \sigma_b^2`, :math:`\sigma^2`
-   the GP's noise). Between steps :math:`b` follows the action: with
-   :math:`\rho = \exp(-\tfrac12 \lVert (x_t - x_{t-1}) / \ell_b \rVert^2)`,
-   :math:`b_t = \rho\, b_{t-1} + \sqrt{1 - \rho^2}\,\sigma_b\,\nu`, the Markov restriction of a
-   stationary SE process over the action (exact for repeats and for far jumps; a return to an
-   earlier region after a detour is treated as fresh). :math:`\sigma_b^2, \ell_b` are fitted to the
-   products of GP residuals of recording pairs within the same training grasp session (a
-   covariogram over the action distance).
+   *Offset state* (:class:`GraspBias`, :class:`RunBelief`): the filter's state is
+   :math:`[\theta, o(x_1), \dots, o(x_K)]`, one block of offsets per distinct action visited, with
+   :math:`y' = f(\theta, x) + \sum_c b_c(x) + w`. Each component :math:`b_c` is a Gaussian process
+   over the action, :math:`\mathrm{Cov}[b_c(x), b_c(x')] = \sqrt{v_c(x) v_c(x')}\,\rho_c(x, x')\,\Sigma_c`,
+   so a new action's offset is a linear combination of the stored ones plus an independent part
+   (exact; a Markov-only version, tried first, let the optimizer "reset" the offset by alternating
+   two tilts). The components:
 
-   The moments stay exact: :math:`b` enters linearly and :math:`(\theta, b)` is jointly Gaussian,
+   * the grasp's (:math:`v \equiv 1`; :math:`\Sigma_b` and :math:`\ell_b` fitted to the products of GP
+     residuals of recording pairs within the same training grasp session, a covariogram over the
+     action distance; :math:`w` keeps the rest of the GP's noise,
+     :math:`\Sigma_w = \Sigma_\text{noise} - \Sigma_b`, with :math:`\Sigma_\text{noise}` the GP's noise
+     level with the measured correlation between neighbouring spectral bins, ≈ 0.5–0.8);
+   * the model's discrepancy at a liquid it was not trained on (:func:`estimate_discrepancy`: an
+     action-dependent variance :math:`v_d(x)` from leave-one-liquid-out residuals of the interior
+     training liquid, the GP's action lengthscales).
+
+   The moments stay exact: the offsets enter linearly and are jointly Gaussian with :math:`\theta`,
    so :math:`E[b \mid \theta]` is linear in :math:`\theta` and
    :math:`\mathrm{Cov}[b, f(\theta, x)] = \Sigma_{b\theta}\Sigma_{\theta\theta}^{-1}\mathrm{Cov}[\theta, f]`;
    hence (with :math:`m, S_f, C_{\theta f}` the GP's exact uncertain-input moments)
    :math:`E[y'] = m + \mu_b`,
-   :math:`\mathrm{Cov}[y'] = S_f - \sigma_b^2 I + \Sigma_{bb} + K + K^\top` with
+   :math:`\mathrm{Cov}[y'] = S_f - \sigma^2 I + \Sigma_w + \Sigma_{bb} + K + K^\top` with
    :math:`K = \mathrm{Cov}[b, f]`, and :math:`\mathrm{Cov}[s, y'] = \mathrm{Cov}[s, f] + \Sigma_{s b}`.
-   The mutual information for a candidate action uses the carried-over bias belief, so a repeated
-   action's diminishing return is priced in.
+   The mutual information for a candidate action uses the offsets predicted there from the whole
+   history, so a repeated action's diminishing return is priced in.
 
 Models without these entries in their metadata (older files, or user tables without repeated
 actions / grasp sessions) run exactly as before: homoscedastic, independent steps.
