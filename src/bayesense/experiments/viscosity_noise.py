@@ -191,7 +191,7 @@ def estimate_whitening(theta, actions, Y, box_lower, box_upper, nodes: tuple[int
 # ------------------------------------------------------------------------------------------------
 @dataclass(frozen=True)
 class ScaleField:
-    """A variance field over the action box on a node grid (bilinear in between, clamped outside)."""
+    """A variance field over the action box on an evenly spaced node grid (bilinear in between, clamped outside)."""
 
     f_nodes: torch.Tensor
     a_nodes: torch.Tensor
@@ -200,8 +200,9 @@ class ScaleField:
     def at(self, x: torch.Tensor) -> torch.Tensor:
         """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""
         def locate(nodes, v):
-            v = v.clamp(float(nodes[0]), float(nodes[-1]))
-            i = (torch.searchsorted(nodes, v.detach().contiguous(), right=True) - 1).clamp(0, nodes.numel() - 2)
+            lo, hi, n = float(nodes[0]), float(nodes[-1]), nodes.numel()
+            v = v.clamp(lo, hi)
+            i = torch.floor((v.detach() - lo) * ((n - 1) / (hi - lo))).long().clamp(0, n - 2)
             return i, (v - nodes[i]) / (nodes[i + 1] - nodes[i])
 
         i, u = locate(self.f_nodes, x[..., 0])
@@ -217,10 +218,14 @@ class ScaleField:
     def from_meta(cls, d: dict) -> ScaleField:
         f = cls(torch.tensor(d["f_nodes"], dtype=F64), torch.tensor(d["a_nodes"], dtype=F64),
                 torch.tensor(d["var"], dtype=F64))
+        def uniform(n):
+            d = torch.diff(n)
+            return bool((d > 0).all()) and float((d - d.mean()).abs().max()) <= 1e-9 * float(d.mean())
+
         if not (f.f_nodes.ndim == 1 and f.a_nodes.ndim == 1 and f.f_nodes.numel() >= 2 and f.a_nodes.numel() >= 2
                 and f.var.shape == (f.f_nodes.numel(), f.a_nodes.numel()) and bool((f.var >= 0).all())
-                and bool((torch.diff(f.f_nodes) > 0).all() and (torch.diff(f.a_nodes) > 0).all())):
-            raise ValueError("scale field shapes or values")
+                and uniform(f.f_nodes) and uniform(f.a_nodes)):
+            raise ValueError("scale field shapes or values (nodes must be evenly spaced and increasing)")
         return f
 
 

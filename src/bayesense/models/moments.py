@@ -173,6 +173,12 @@ class PartialMoments:
         cross_u = torch.exp(-0.25 * sq_dist(Zu, Zu, p.lengthscale[self.u_idx]))
         self.Q_u = p.signal_var**2 * cross_u * torch.exp(-0.5 * logdet2 - 0.5 * zpz)  # (U, U)
         self.BQ_u = p.B * self.Q_u  # (U, U)
+        # Q_u = E[k_u(z) k_u(z)^T] over the belief is a Gram matrix (PSD); over a few uncertain dims
+        # it is numerically low-rank. Keeping the eigenpairs above 1e-14 of the largest gives
+        # beta^T diag(k) Q_u diag(k) beta through an (U x r) factor: exact to rounding, r << U.
+        w, V = torch.linalg.eigh(0.5 * (self.Q_u + self.Q_u.T))
+        keep = w > 1e-14 * w.max().clamp_min(1e-300)
+        self.FQ_u = (V[:, keep] * w[keep].sqrt()).T.contiguous()  # (r, U)
         # cross-covariance for the uncertain block: Sigma_u (Sigma_u+Lam_u)^-1 W^T (q ⊙ beta)
         self.Cproj = cov_u @ torch.cholesky_solve(W.T, L1)  # (Du, U)
 
@@ -187,7 +193,8 @@ class PartialMoments:
         q = self.q_u * kx  # (..., U)
         mt = q @ p.beta  # (..., E)
         bk = kx.unsqueeze(-1) * p.beta  # (..., U, E)
-        bQb = bk.transpose(-1, -2) @ self.Q_u @ bk  # (..., E, E)
+        T = self.FQ_u @ bk  # (..., r, E)
+        bQb = T.transpose(-1, -2) @ T  # (..., E, E) = bk^T Q_u bk
         trBQ = ((kx @ self.BQ_u) * kx).sum(-1)  # (...,)
         E = p.output_dim
         eye = torch.eye(E, dtype=kx.dtype)
