@@ -239,6 +239,9 @@ def test_partial_moments_equal_full_moments_with_a_known_block(kind, u_idx):
     # a single known input, and numpy input
     one = pm(x[0, 0].numpy())
     assert one.mean.shape == (E,) and float((one.cov - ref.cov[0, 0]).abs().max()) <= tol
+    # the low-rank factor used for beta^T diag(k) Q diag(k) beta reproduces Q to rounding
+    Qmax = float(pm.Q_u.abs().max())
+    assert float((pm.FQ_u.T @ pm.FQ_u - pm.Q_u).abs().max()) <= 1e-12 * Qmax
 
 
 def test_partial_moments_are_differentiable_in_the_known_inputs():
