@@ -53,10 +53,13 @@ def viscosity_gp_slices(gp, path: Path, n: int = 81) -> str:
         w = whitening_of(gp)
         if w is not None:  # back to feature units (log band power) at each action
             m = w.invert(m, Z[:, 1:].numpy())
+        tr = gp.meta.get("observation_transform") or {}
+        unit = (f"ln(normalized power + {tr['floor']:g})" if tr.get("name") == "log_floor"
+                else "normalized power")
         for i, b in enumerate(bins):
             ax = axes[i, j]
             im = ax.pcolormesh(F, A, m[:, b].reshape(F.shape), shading="auto", cmap="jet")
-            fig.colorbar(im, ax=ax, label="normalized power")
+            fig.colorbar(im, ax=ax, label=unit)
             ax.set_title(f"{lname}: power at {FEATURE_FREQS_HZ[b]:.2f} Hz")
             ax.set_xlabel("shaking frequency f [Hz]")
             ax.set_ylabel("rotation angle φ [deg]")
