@@ -490,8 +490,7 @@ def write_table(path, columns: dict[str, np.ndarray]) -> Path:
 
     CSV cells are ``repr`` of float64 (round-trips exactly) or integers for integer columns.
     """
-    import os
-    import tempfile
+    from .io import atomic_file
 
     path = Path(path)
     names = list(columns)
@@ -506,22 +505,14 @@ def write_table(path, columns: dict[str, np.ndarray]) -> Path:
             import pyarrow.parquet as pq
         except ImportError as exc:
             raise DataFileError(f"{path}: writing Parquet needs pyarrow (pip install 'bayesense[data]')") from exc
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-")
-    try:
+    with atomic_file(path, suffix=path.suffix) as tmp:
         if parquet:
-            os.close(fd)
             pq.write_table(pa.table({k: a for k, a in zip(names, arrs, strict=True)}), tmp)
         else:
-            with os.fdopen(fd, "w", encoding="utf-8", newline="") as f:
+            with open(tmp, "w", encoding="utf-8", newline="") as f:
                 csv.writer(f, lineterminator="\n").writerow(names)  # quotes names holding commas or quotes
                 for row in zip(*(_as_cells(a) for a in arrs), strict=True):
                     f.write(",".join(map(repr, row)) + "\n")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
     return path
 
 

@@ -20,8 +20,6 @@ runs do (:mod:`bayesense.experiments.softrobot_estimators`).
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -288,32 +286,13 @@ def write_log(path, record: Record, columns: LogColumns | None = None) -> Path:
 
 
 def write_columns(path, data: dict[str, np.ndarray]) -> Path:
-    """Equal-length float columns to CSV (by :func:`bayesense.tables.write_csv`) or Parquet (pyarrow), atomically."""
-    from ..tables import write_csv
+    """Equal-length float64 columns to a .csv or .parquet file, atomically (:func:`bayesense.tables.write_table`)."""
+    from ..tables import write_table
 
     path = Path(path)
-    suffix = path.suffix.lower()
-    if suffix in (".csv", ".txt"):
-        return write_csv(path, data)
-    if suffix not in (".parquet", ".pq"):
+    if path.suffix.lower() not in (".csv", ".txt", ".parquet", ".pq"):
         raise ConfigError(f"{path}: write a .csv or a .parquet file (got {path.suffix or 'no extension'!r})")
-    try:
-        import pyarrow as pa
-        import pyarrow.parquet as pq
-    except ImportError as exc:
-        raise ConfigError(f"{path}: writing Parquet needs pyarrow (pip install 'bayesense[data]')") from exc
-    table = pa.table({k: np.asarray(v, dtype=np.float64) for k, v in data.items()})
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=path.suffix)
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-    return path
+    return write_table(path, {k: np.asarray(v, dtype=np.float64) for k, v in data.items()})
 
 
 def require_rate_match(record: Record, model_rate_hz: float) -> None:

@@ -280,10 +280,8 @@ class GraspBias:
             out.append(OffsetComponent(self.disc_cov, self.disc_lengthscale, self.disc_scale))
         return out
 
-    def rho(self, x: torch.Tensor, x_prev: torch.Tensor | None, lengthscale=None) -> torch.Tensor:
-        """Correlation of the offsets at ``x`` ``(..., 2)`` and ``x_prev`` (0 if no previous step)."""
-        if x_prev is None:
-            return torch.zeros(x.shape[:-1], dtype=F64)
+    def rho(self, x: torch.Tensor, x_prev: torch.Tensor, lengthscale=None) -> torch.Tensor:
+        """Correlation of the offsets at ``x`` ``(..., 2)`` and ``x_prev`` (broadcast)."""
         ls = torch.as_tensor(self.lengthscale if lengthscale is None else lengthscale, dtype=F64)
         return torch.exp(-0.5 * ((x - x_prev) / ls).pow(2).sum(-1))
 
@@ -327,6 +325,22 @@ def _psd_clip(A: np.ndarray, lo: float = 0.0) -> np.ndarray:
     return (V * np.maximum(w, lo)) @ V.T
 
 
+def _covariogram(prod: np.ndarray, d: np.ndarray, lf_grid, la_grid) -> tuple[float, float, float]:
+    """Least-squares fit of ``v exp(-½((Δf/ℓf)² + (Δφ/ℓφ)²))`` to pair products: ``(v, ℓf, ℓφ)``, ℓ on the grids."""
+    best = None
+    for lf in lf_grid:
+        for la in la_grid:
+            k = np.exp(-0.5 * ((d[:, 0] / lf) ** 2 + (d[:, 1] / la) ** 2))
+            kk = float(k @ k)
+            if kk <= 0:
+                continue
+            v = max(float(prod @ k) / kk, 0.0)
+            sse = float(((prod - v * k) ** 2).sum())
+            if best is None or sse < best[0]:
+                best = (sse, v, float(lf), float(la))
+    return best[1:]
+
+
 def estimate_grasp_bias(residuals, actions, groups, noise_var: float, max_share: float = 0.9,
                         max_pairs: int = 200_000, seed: int = 0) -> tuple[GraspBias, dict]:
     r"""Fit the noise model to GP residuals of the training recordings.
@@ -367,18 +381,7 @@ def estimate_grasp_bias(residuals, actions, groups, noise_var: float, max_share:
         ii, jj = ii[pick], jj[pick]
     prod = (R[ii] * R[jj]).mean(1)
     d = A[ii] - A[jj]
-    best = None
-    for lf in np.geomspace(0.005, 1.0, 31):
-        for la in np.geomspace(0.5, 200.0, 31):
-            k = np.exp(-0.5 * ((d[:, 0] / lf) ** 2 + (d[:, 1] / la) ** 2))
-            kk = float(k @ k)
-            if kk <= 0:
-                continue
-            v = max(float(prod @ k) / kk, 0.0)
-            sse = float(((prod - v * k) ** 2).sum())
-            if best is None or sse < best[0]:
-                best = (sse, v, lf, la)
-    _, v, lf, la = best
+    v, lf, la = _covariogram(prod, d, np.geomspace(0.005, 1.0, 31), np.geomspace(0.5, 200.0, 31))
     k = np.exp(-0.5 * ((d[:, 0] / lf) ** 2 + (d[:, 1] / la) ** 2))
     Sb = (R[ii] * k[:, None]).T @ R[jj] / float(k @ k)
     Sb = _psd_clip(Sb)
@@ -397,21 +400,6 @@ def estimate_grasp_bias(residuals, actions, groups, noise_var: float, max_share:
             "lengthscale": list(fit.lengthscale), "noise_var": float(noise_var),
             "residual_var": float(np.mean(np.diag(C))), "capped": capped}
     return fit, info
-
-
-def _covariogram(prod: np.ndarray, d: np.ndarray, lf_grid, la_grid):
-    best = None
-    for lf in lf_grid:
-        for la in la_grid:
-            k = np.exp(-0.5 * ((d[:, 0] / lf) ** 2 + (d[:, 1] / la) ** 2))
-            kk = float(k @ k)
-            if kk <= 0:
-                continue
-            v = max(float(prod @ k) / kk, 0.0)
-            sse = float(((prod - v * k) ** 2).sum())
-            if best is None or sse < best[0]:
-                best = (sse, v, float(lf), float(la))
-    return best[1:]
 
 
 def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengthscale,
@@ -514,19 +502,16 @@ class RunBelief:
     """
 
     def __init__(self, gp, prior: tuple[float, float]):
-        from ..filters import ExactMoments, GPConditional, StateSpaceModel, linear_gaussian
+        from .viscosity import observation_model
 
         self.gp = gp
         self.bias = grasp_bias_of(gp)
         self.E = gp.output_dim
         pm, pv = prior
-        self._theta_obs = GPConditional(gp, state_dim=1, state_inputs=[0], input_index=[0, 1])
-        self._exact = ExactMoments()
-        static = linear_gaussian(torch.eye(1, dtype=F64), torch.zeros(1, 1, dtype=F64))
-        self.model = StateSpaceModel(static, self._theta_obs)
+        self.model = observation_model(gp)  # θ static, y = f(θ, x) + ε: paper Eqs. 6–7
+        self._theta_obs = self.model.observation
         self.state = Gaussian(torch.tensor([pm], dtype=F64), torch.tensor([[pv]], dtype=F64))
         self.actions = torch.zeros(0, 2, dtype=F64)  # visited actions, one block each
-        self.last_action: torch.Tensor | None = None
         if self.bias is not None:
             self._adjust = self.bias.white_cov - gp.params.noise_var * torch.eye(self.E, dtype=F64)
             self.comps = self.bias.components
@@ -623,12 +608,11 @@ class RunBelief:
 
     def update(self, x: torch.Tensor, y_model: torch.Tensor) -> float:
         """Condition on the model-space observation ``y_model`` at action ``x``; returns log p(y)."""
-        from ..filters import update
+        from .viscosity import update_belief
 
         x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
-        self.last_action = x.clone()
         if self.bias is None:
-            upd = update(self.state, self.model, y_model, x, moments=self._exact)
+            upd = update_belief(self.model, self.state, x, y_model)
             self.state = upd.filtered
             return float(upd.log_likelihood)
         st, acts, y_mean, S, C = self.predict_observation(x)
