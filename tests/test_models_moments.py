@@ -274,3 +274,37 @@ def test_bad_input_covariances_and_shapes_are_rejected():
     pm = gp.partial_moments([0.0], [[1.0]], [0])
     with pytest.raises(ShapeError):
         pm(torch.zeros(4, 2, dtype=F64))  # one known dim, not two
+
+
+@pytest.mark.parametrize("dense", [False, True], ids=["series", "dense"])
+@pytest.mark.parametrize("dim", [0, 2])
+@pytest.mark.parametrize("kind", ["exact", "vfe", "fitc"])
+def test_scalar_belief_moments_equal_full_moments(kind, dim, dense, monkeypatch):
+    """The one-uncertain-dim filter form (centred covariance, series or dense) equals gp.moments
+    with a zero known block, to the same rounding bound, from a point belief to one wider than
+    the lengthscale."""
+    from bayesense.models import moments as M
+
+    if dense:
+        monkeypatch.setattr(M, "SERIES_TERMS_MAX", 1)  # every call takes the dense U x U form
+    D, E = 3, 4
+    gp = random_gp(D, E, kind, True, seed=21)
+    g = torch.Generator().manual_seed(22)
+    for var in (0.0, 1e-6, 0.05, 0.8, 9.0):
+        mu = float(0.5 * torch.randn((), generator=g, dtype=F64))
+        x = torch.randn(D - 1, generator=g, dtype=F64)
+        mean = torch.empty(D, dtype=F64)
+        mean[dim] = mu
+        mean[[j for j in range(D) if j != dim]] = x
+        cov = torch.zeros(D, D, dtype=F64)
+        cov[dim, dim] = var
+        ref = gp.moments(mean, cov)
+        out = M.scalar_belief_moments(gp, mu, var, x, dim=dim)
+        tol = roundoff_scale(gp, mean, cov)
+        assert out.mean.shape == (E,) and out.cov.shape == (E, E) and out.cross_cov.shape == (1, E)
+        assert float((out.mean - ref.mean).abs().max()) <= tol
+        assert float((out.cov - ref.cov).abs().max()) <= tol
+        assert float((out.cross_cov[0] - ref.cross_cov[dim]).abs().max()) <= tol
+    with pytest.raises(ShapeError):
+        M.scalar_belief_moments(gp, 0.0, 1.0, torch.zeros(D, dtype=F64))
+

@@ -62,9 +62,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.linalg import solve_triangular
 
 from ..errors import ConfigError, ModelFileError, ShapeError
 from ..gaussian import Gaussian, cholesky
+from ..models.moments import scalar_belief_moments
 
 F64 = torch.float64
 
@@ -210,6 +212,25 @@ class ScaleField:
         V = self.var
         return ((1 - u) * (1 - w) * V[i, j] + u * (1 - w) * V[i + 1, j] + (1 - u) * w * V[i, j + 1]
                 + u * w * V[i + 1, j + 1])
+
+    def at_float(self, f: float, a: float) -> float:
+        """:meth:`at` for one action given as floats (the filter's hot path; not differentiable)."""
+        tab = self.__dict__.get("_table")
+        if tab is None:
+            fn, an = self.f_nodes.tolist(), self.a_nodes.tolist()
+            tab = (fn[0], fn[-1], len(fn), an[0], an[-1], len(an), self.var.tolist(), fn, an)
+            object.__setattr__(self, "_table", tab)
+        f0, f1, nf, a0, a1, na, V, fn, an = tab
+
+        def locate(v, lo, hi, n, nodes):
+            v = min(max(v, lo), hi)
+            i = min(max(int(math.floor((v - lo) * ((n - 1) / (hi - lo)))), 0), n - 2)
+            return i, (v - nodes[i]) / (nodes[i + 1] - nodes[i])
+
+        i, u = locate(f, f0, f1, nf, fn)
+        j, w = locate(a, a0, a1, na, an)
+        return ((1 - u) * (1 - w) * V[i][j] + u * (1 - w) * V[i + 1][j] + (1 - u) * w * V[i][j + 1]
+                + u * w * V[i + 1][j + 1])
 
     def to_meta(self) -> dict:
         return {"f_nodes": self.f_nodes.tolist(), "a_nodes": self.a_nodes.tolist(), "var": self.var.tolist()}
@@ -516,6 +537,9 @@ class RunBelief:
             self._adjust = self.bias.white_cov - gp.params.noise_var * torch.eye(self.E, dtype=F64)
             self.comps = self.bias.components
             self.C = len(self.comps)
+            self._ls_np = [np.asarray(comp.lengthscale, dtype=float) for comp in self.comps]
+            self._cov_np = [comp.cov.numpy() for comp in self.comps]
+            self._adjust_np = self._adjust.numpy()
             self._H = torch.cat([torch.eye(self.E, dtype=F64)] * self.C, dim=1)  # (E, C E): sum of components
 
     @property
@@ -534,59 +558,141 @@ class RunBelief:
         base = 1 + torch.arange(K) * CE + c * E
         return (base[:, None] + torch.arange(E)[None, :]).reshape(-1)
 
-    def _scale_at_actions(self, c: int) -> torch.Tensor:
-        key = (c, self.num_blocks)
-        cache = self.__dict__.setdefault("_scale_cache", {})
-        if key not in cache:
-            cache[key] = self.comps[c].scale.at(self.actions)
-        return cache[key]
+    def _prior_np(self, c: int):
+        """``(P_c, P_c^{-1}, sqrt v_c(X))`` over the stored actions, numpy (cached per actions array)."""
+        cache = self.__dict__.setdefault("_prior_cache", {})
+        hit = cache.get(c)
+        if hit is not None and hit[0] is self.actions:
+            return hit[1:]
+        comp = self.comps[c]
+        X = self.actions.numpy()
+        K = X.shape[0]
+        Pc = np.exp(-0.5 * ((((X[:, None, :] - X[None, :, :]) / self._ls_np[c]) ** 2).sum(-1)))
+        if comp.scale is None:
+            sv = np.ones(K)
+        else:
+            # the scale at the stored actions: reuse the previous actions' values when they are a prefix
+            old = None if hit is None else hit[0].numpy()
+            j = 0
+            if old is not None and old.shape[0] <= K and np.array_equal(old, X[:old.shape[0]]):
+                j = old.shape[0]
+            new = [comp.scale.at_float(float(f), float(a)) for f, a in X[j:]]
+            sv = np.concatenate([hit[3][:j] if j else np.zeros(0), np.sqrt(np.maximum(new, 0.0))])
+            Pc *= np.outer(sv, sv)
+        Pc[np.diag_indices(K)] += 1e-9
+        cache[c] = (self.actions, Pc, np.linalg.inv(Pc), sv)
+        return cache[c][1:]
 
     def P(self, c: int) -> torch.Tensor:
         """Prior kernel matrix of component ``c`` over the stored actions (with 1e-9 jitter)."""
-        X = self.actions
-        return self.comps[c].kernel(X, X) + 1e-9 * torch.eye(X.shape[0], dtype=F64)
+        return torch.from_numpy(self._prior_np(c)[0])
 
-    def _with_block(self, x: torch.Tensor) -> tuple[Gaussian, torch.Tensor, int]:
-        """The state with the offset block of action ``x`` (appended if new), the actions, the block index."""
+    def _buffer(self, size: int) -> torch.Tensor:
+        """The capacity buffer whose top-left ``n × n`` corner is the state's covariance (≥ ``size`` square).
+
+        Updates happen in place there: a new offset block is written into the spare rows and
+        columns beside the current state, and the downdate ``P - W^T W`` is one in-place BLAS call,
+        so an update neither copies nor allocates an n×n array (at n ≈ 400 that traffic cost more than
+        the arithmetic). Hence, as FilterPy's filters overwrite ``P``, a :attr:`state` taken before
+        an update is overwritten by it: copy it to keep it.
+        """
+        B = self.__dict__.get("_buf")
+        cov = self.state.cov
+        n = cov.shape[0]
+        inside = (B is not None and cov.data_ptr() == B.data_ptr() and cov.stride() == (B.shape[1], 1))
+        if inside and B.shape[0] >= size:
+            return B
+        cap = max(size, 64, 2 * B.shape[0] if inside else 0)
+        B2 = torch.empty(cap, cap, dtype=F64)
+        B2[:n, :n] = cov
+        self._buf = B2
+        return B2
+
+    def _extend(self, x: np.ndarray, in_place: bool = False):
+        """``(mean, cov, actions, k)``: the state with the offset block of ``x`` (appended if new), numpy.
+
+        With ``in_place`` the covariance is the capacity buffer's corner (see :meth:`_buffer`; the
+        current state's values are untouched); otherwise a new array, or the current one when a
+        visited block is reused.
+        """
         K, E, C = self.num_blocks, self.E, self.C
-        m, P = self.state.mean, self.state.cov
+        CE = C * E
+        m = self.state.mean.numpy()
         n = m.shape[0]
+        if in_place:
+            Bn = self._buffer(n + CE).numpy()
+            P = Bn[:n, :n]
+        else:
+            P = self.state.cov.numpy()
+        X = self.actions.numpy()
         if K:
-            rho = [self.bias.rho(x, self.actions, comp.lengthscale) for comp in self.comps]
-            k = int(torch.argmax(rho[0]))
+            rho = [np.exp(-0.5 * (((x - X) / ls) ** 2).sum(1)) for ls in self._ls_np]  # (K,) each
+            k = int(np.argmax(rho[0]))
             if min(float(r[k]) for r in rho) >= REUSE_RHO:
-                return self.state, self.actions, k
-            mb = m[1:].reshape(K, C, E)  # views of the stored blocks: [block, component, output]
-            Pxb = P[:, 1:].reshape(n, K, C, E)
-            Pbb = P[1:, 1:].reshape(K, C, E, K, C, E)
-            As, fresh = [], []
+                return m, (P if in_place else P.copy()), X, k
+            A = np.empty((C, K))
+            fresh = []
             for c, comp in enumerate(self.comps):
+                _, Pinv, sv = self._prior_np(c)
                 if comp.scale is None:
                     p, vx = rho[c], 1.0
                 else:
-                    vx = comp.scale.at(x)
-                    p = rho[c] * (vx * self._scale_at_actions(c)).clamp_min(0).sqrt()
-                a = torch.linalg.solve(self.P(c), p)  # (K,)
-                As.append(a)
-                fresh.append(max(0.0, float(vx) - float(a @ p)))
-            m_new = torch.cat([As[c] @ mb[:, c, :] for c in range(C)])
-            C_new = torch.cat([Pxb[:, :, c, :].transpose(1, 2) @ As[c] for c in range(C)], dim=1)
-            V_new = torch.zeros(C * E, C * E, dtype=F64)
+                    vx = comp.scale.at_float(float(x[0]), float(x[1]))
+                    p = rho[c] * math.sqrt(max(vx, 0.0)) * sv
+                A[c] = Pinv @ p
+                fresh.append(max(0.0, vx - float(A[c] @ p)))
+            # the new block: o_new[c] = sum_k A[c, k] o_k[c] + an independent part of covariance fresh_c Σ_c
+            Mb = m[1:].reshape(K, C, E)
+            m_new = np.empty((C, E))
             for c in range(C):
-                for d in range(C):
-                    T = (As[c] @ Pbb[:, c, :, :, d, :].reshape(K, -1)).reshape(E, K, E)  # Σ_k a_k P[k, i, l, j]
-                    V_new[c * E:(c + 1) * E, d * E:(d + 1) * E] = T.transpose(1, 2) @ As[d]
-                V_new[c * E:(c + 1) * E, c * E:(c + 1) * E] += fresh[c] * self.comps[c].cov
+                m_new[c] = A[c] @ Mb[:, c, :]
+            # Cov[state, o_new]: A (C, K) against each row's (K, C E) blocks, the c-th of each
+            # (one batched BLAS product, on the strided buffer corner without a copy)
+            Pt = torch.from_numpy(P[:, 1:]).reshape(n, K, CE)
+            C_new = (torch.from_numpy(A) @ Pt).reshape(n, C, C, E).diagonal(dim1=1, dim2=2).transpose(1, 2).numpy()
+            Cb = C_new[1:].reshape(K, C, E, C, E)  # [l, d, j, c, i] = Cov[o_l[d, j], o_new[c, i]]
+            V_new = np.empty((C, E, C, E))
+            for d in range(C):
+                V_new[:, :, d, :] = np.tensordot(A[d], Cb[:, d], axes=(0, 0)).transpose(1, 2, 0)
+            V_new = V_new.reshape(CE, CE)
+            for c in range(C):
+                V_new[c * E:(c + 1) * E, c * E:(c + 1) * E] += fresh[c] * self._cov_np[c]
+            m_new, C_new = m_new.reshape(CE), C_new.reshape(n, CE)
         else:
-            m_new = torch.zeros(C * E, dtype=F64)
-            C_new = torch.zeros(n, C * E, dtype=F64)
-            V_new = torch.block_diag(*[comp.var_at(x) * comp.cov for comp in self.comps])
-        P2 = torch.zeros(n + C * E, n + C * E, dtype=F64)
-        P2[:n, :n] = P
+            m_new = np.zeros(CE)
+            C_new = np.zeros((n, CE))
+            V_new = np.zeros((CE, CE))
+            for c, comp in enumerate(self.comps):
+                v = 1.0 if comp.scale is None else comp.scale.at_float(float(x[0]), float(x[1]))
+                V_new[c * E:(c + 1) * E, c * E:(c + 1) * E] = v * self._cov_np[c]
+        if in_place:
+            P2 = Bn[:n + CE, :n + CE]
+        else:
+            P2 = np.empty((n + CE, n + CE))
+            P2[:n, :n] = P
         P2[:n, n:] = C_new
         P2[n:, :n] = C_new.T
         P2[n:, n:] = 0.5 * (V_new + V_new.T)
-        return Gaussian(torch.cat([m, m_new]), P2), torch.cat([self.actions, x.reshape(1, 2)]), K
+        return np.concatenate([m, m_new]), P2, np.concatenate([X, x.reshape(1, 2)]), K
+
+    def _with_block(self, x: torch.Tensor) -> tuple[Gaussian, torch.Tensor, int]:
+        """The state with the offset block of action ``x`` (appended if new), the actions, the block index."""
+        m, P, X, k = self._extend(torch.as_tensor(x, dtype=F64).detach().reshape(2).numpy())
+        return Gaussian(torch.from_numpy(m), torch.from_numpy(P)), torch.from_numpy(X), k
+
+    def _predict(self, x: torch.Tensor, in_place: bool = False):
+        m, P, X, k = self._extend(x.numpy(), in_place)
+        E, C = self.E, self.C
+        CE = C * E
+        n = m.shape[0]
+        sel = slice(1 + k * CE, 1 + (k + 1) * CE)
+        mo = scalar_belief_moments(self.gp, float(m[0]), float(P[0, 0]), x)  # f's moments under the θ marginal
+        C_sf = np.outer(P[:, 0], mo.cross_cov[0].numpy() / P[0, 0])  # (n, E) Cov[s, f] by Gaussian conditioning on θ
+        PH = P[:, sel].reshape(n, C, E).sum(1)  # (n, E) Cov[s, sum of the block's offsets]
+        Kbf = C_sf[sel].reshape(C, E, E).sum(0)  # Cov[sum of offsets, f]
+        S = mo.cov.numpy() + self._adjust_np + PH[sel].reshape(C, E, E).sum(0) + Kbf + Kbf.T
+        y_mean = mo.mean.numpy() + m[sel].reshape(C, E).sum(0)
+        return m, P, X, y_mean, 0.5 * (S + S.T), C_sf + PH
 
     def predict_observation(self, x: torch.Tensor):
         """Exact moments of the next model-space observation at action ``x`` (nothing is changed).
@@ -595,16 +701,9 @@ class RunBelief:
         the belief with the action's offset block in place.
         """
         x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
-        st, acts, k = self._with_block(x)
-        CE = self.C * self.E
-        m, P = st.mean, st.cov
-        sel = slice(1 + k * CE, 1 + (k + 1) * CE)
-        H = self._H
-        mo = self._theta_obs.moments(m[:1], P[:1, :1], x)  # f's moments under the θ marginal
-        C_sf = P[:, :1] @ (mo.cross_cov / P[0, 0])  # (n, E) Cov[s, f] by Gaussian conditioning on θ
-        Kbf = H @ C_sf[sel]  # Cov[sum of offsets, f]
-        S = mo.cov + self._adjust + H @ P[sel, sel] @ H.T + Kbf + Kbf.T
-        return st, acts, mo.mean + H @ m[sel], 0.5 * (S + S.T), C_sf + P[:, sel] @ H.T
+        m, P, X, y_mean, S, C = self._predict(x)
+        t = torch.from_numpy
+        return Gaussian(t(m), t(P)), t(X), t(y_mean), t(S), t(C)
 
     def update(self, x: torch.Tensor, y_model: torch.Tensor) -> float:
         """Condition on the model-space observation ``y_model`` at action ``x``; returns log p(y)."""
@@ -615,14 +714,21 @@ class RunBelief:
             upd = update_belief(self.model, self.state, x, y_model)
             self.state = upd.filtered
             return float(upd.log_likelihood)
-        st, acts, y_mean, S, C = self.predict_observation(x)
-        L = cholesky(S, name="innovation covariance", warn=False)
-        W = torch.linalg.solve_triangular(L, C.T, upper=False)  # (E, n)
-        z = torch.linalg.solve_triangular(L, (y_model - y_mean)[:, None], upper=False)[:, 0]
-        cov = st.cov - W.T @ W
-        self.state = Gaussian(st.mean + W.T @ z, 0.5 * (cov + cov.T))
-        self.actions = acts
-        return float(-0.5 * (z @ z) - torch.log(L.diagonal()).sum() - 0.5 * self.E * math.log(2 * math.pi))
+        m, P, X, y_mean, S, C = self._predict(x, in_place=True)
+        L = cholesky(torch.from_numpy(S), name="innovation covariance", warn=False).numpy()
+        W = solve_triangular(L, C.T, lower=True, check_finite=False)  # (E, n)
+        resid = torch.as_tensor(y_model, dtype=F64).numpy() - y_mean
+        z = solve_triangular(L, resid, lower=True, check_finite=False)
+        # P ← P - W^T W in place in the buffer (one BLAS call on the strided corner, no n×n
+        # temporaries). The result is symmetric to rounding (bitwise with the BLAS here); the small
+        # matrices drawn from the state are symmetrized where they are factorized.
+        n2 = m.shape[0]
+        cov = self._buf[:n2, :n2]
+        Wt = torch.from_numpy(W)
+        cov.addmm_(Wt.T, Wt, alpha=-1.0)
+        self.state = Gaussian(torch.from_numpy(m + W.T @ z), cov)
+        self.actions = torch.from_numpy(X)
+        return float(-0.5 * (z @ z) - np.log(np.diag(L)).sum() - 0.5 * self.E * math.log(2 * math.pi))
 
     def objective(self):
         """I(θ; y | x) for the next action, with each candidate's offsets given the history."""

@@ -31,6 +31,7 @@ from __future__ import annotations
 import math
 from typing import NamedTuple
 
+import numpy as np
 import torch
 
 from ..errors import ShapeError
@@ -201,3 +202,90 @@ class PartialMoments:
         S = bQb - mt.unsqueeze(-1) * mt.unsqueeze(-2) + (p.signal_var - trBQ + p.noise_var)[..., None, None] * eye
         C = self.Cproj @ (q.unsqueeze(-1) * p.beta)  # (..., Du, E)
         return Moments(p.mean_const + mt, symmetrize(S), C)
+
+
+SERIES_TERMS_MAX = 40  # beyond this many series terms, scalar_belief_moments takes the dense form
+
+
+def scalar_belief_moments(gp, mean, var, known, dim: int = 0) -> Moments:
+    r"""Exact moments when one input dim is uncertain, :math:`z_d \sim \mathcal N(\mu, s)`, and the rest known.
+
+    The one-step form of :class:`PartialMoments` for a filter update (one belief, one action, no
+    caching). With :math:`k_i` the kernel factor of the known dims, :math:`\delta_i = Z_{i,d} - \mu`,
+    :math:`L = \ell_d^2` and :math:`w_i = q_{\theta,i} k_i` (so :math:`\tilde m = \beta^\top w`), the
+    ratio :math:`R_{ij} = Q_{ij} / (w_i w_j)` has the closed form
+
+    .. math::
+        R_{ij} = h_i h_j\, e^{a\delta_i\delta_j},\quad
+        h_i = \Bigl(\frac{1 + s/L}{\sqrt{1 + 2s/L}}\Bigr)^{1/2} e^{-b\delta_i^2},\quad
+        a = \frac{s}{L(L+2s)},\quad b = \frac{s^2}{2L(L+2s)(L+s)},
+
+    and :math:`R \to 1` as :math:`s \to 0`. The output covariance is taken in centred form,
+    :math:`\beta^\top\mathrm{diag}(w)(R - 1)\mathrm{diag}(w)\beta`, not as
+    :math:`\beta^\top Q\beta - \tilde m\tilde m^\top`, whose two terms nearly cancel when the
+    lengthscale is long against the belief (they agree to ~7 digits on the viscosity model). With
+    :math:`e^{a\delta_i\delta_j} = \sum_n (a\delta_i\delta_j)^n/n!` and
+    :math:`h_ih_j - 1 = (h_i-1)(h_j-1) + (h_i-1) + (h_j-1)`, both :math:`R - 1` and :math:`R` are
+    sums of rank-one terms; the series is cut where its next term, relative to its first, is below
+    1e-17 (:math:`a\max\delta^2` is ~0.01 on the viscosity model, so 4–6 terms), which makes the
+    cost O(U E n) plus n products with :math:`B`. When :math:`a\max\delta^2` is large (a belief
+    wider than the lengthscale) and more than :data:`SERIES_TERMS_MAX` terms would be needed, the
+    dense U×U form is used.
+
+    Args:
+        gp: the GP. mean, var: the belief of input dim ``dim`` (scalars, ``var`` ≥ 0).
+        known: ``(D - 1,)`` the other input dims, in order.
+
+    Returns:
+        :class:`Moments` with ``cross_cov`` of shape ``(1, E)`` (Cov[z_dim, y]). Computed in numpy
+        (float64) for speed: not differentiable; :func:`gp_moments` is.
+    """
+    p = gp.params
+    D = p.input_dim
+    known = as_tensor(known, name="known inputs").reshape(-1)
+    if known.shape[0] != D - 1:
+        raise ShapeError(f"known inputs must have D-1={D - 1} values; got {known.shape[0]}")
+    mu = float(as_tensor(mean, name="belief mean").reshape(()))
+    s = float(as_tensor(var, name="belief variance").reshape(()))
+    # numpy views of the model (zero-copy): this is a filter's hot path, a few dozen small
+    # operations that cost ~1 µs each in numpy against ~5 µs as torch ops
+    k_idx = [j for j in range(D) if j != dim]
+    Z, beta, B = p.support.detach().numpy(), p.beta.detach().numpy(), p.B.detach().numpy()
+    ls = p.lengthscale.detach().numpy()
+    diff = (Z[:, k_idx] - known.detach().numpy()) / ls[k_idx]
+    L = float(ls[dim]) ** 2
+    d = Z[:, dim] - mu  # (U,)
+    d2 = d * d
+    r = s / L
+    c_h = 0.5 * (math.log1p(r) - 0.5 * math.log1p(2.0 * r))  # log of h's constant factor
+    # w = q_θ ⊙ k: log w = log α² - log(1 + r)/2 - δ²/(2(s + L)) - |diff|²/2
+    w = np.exp(-0.5 * ((diff * diff).sum(1) + d2 / (s + L)) + (math.log(float(p.signal_var)) - 0.5 * math.log1p(r)))
+    mt = w @ beta  # (E,)
+    a = s / (L * (L + 2.0 * s))
+    b = s * s / (2.0 * L * (L + 2.0 * s) * (L + s))
+    E = p.output_dim
+    t = a * float(d2.max())
+    n_terms, term = 1, 1.0
+    while term > 1e-17 and n_terms <= SERIES_TERMS_MAX:  # term = t^(n-1) / n!: the n-th over the first
+        n_terms += 1
+        term *= t / n_terms
+    if n_terms <= SERIES_TERMS_MAX:
+        hm1 = np.expm1(c_h - b * d2)
+        x = math.sqrt(a) * d
+        V = np.empty((d.shape[0], n_terms))  # diag(w) R diag(w) = V V^T
+        V[:, 0] = w * (hm1 + 1.0)
+        for n in range(1, n_terms):
+            V[:, n] = V[:, n - 1] * x * (1.0 / math.sqrt(n))  # w h (sqrt(a) δ)^n / sqrt(n!)
+        Pm = beta.T @ np.concatenate([V[:, 1:], (w * hm1)[:, None]], 1)  # (E, n)
+        P1 = Pm[:, -1]
+        Sf = Pm @ Pm.T + np.outer(P1, mt) + np.outer(mt, P1)
+        trBQ = float((V * (B @ V)).sum())
+    else:
+        logR = (2.0 * c_h + a * np.outer(d, d)) - b * (d2[:, None] + d2[None, :])
+        wb = w[:, None] * beta
+        Sf = wb.T @ (np.expm1(logR) @ wb)
+        trBQ = float(w @ ((B * np.exp(logR)) @ w))
+    S = Sf + (float(p.signal_var) - trBQ + float(p.noise_var)) * np.eye(E)
+    C = (w * d) @ beta * (s / (s + L))  # (E,)
+    t_ = torch.from_numpy
+    return Moments(p.mean_const + t_(mt), t_(0.5 * (S + S.T)), t_(C[None, :]))
