@@ -369,6 +369,7 @@ class StepRecord:
     commanded_angle: np.ndarray | None = field(default=None, repr=False)
     tactile: np.ndarray | None = field(default=None, repr=False)
     times: np.ndarray | None = field(default=None, repr=False)
+    observation: np.ndarray | None = field(default=None, repr=False)  # model-space y (for replays)
 
 
 @dataclass
@@ -489,6 +490,7 @@ def run_estimation(
         belief = rb.theta
         r = StepRecord(t, float(x[0]), float(x[1]), float(belief.mean[0]), float(belief.cov[0, 0]),
                        sel.select_ms, update_ms, sel.mi, ll)
+        r.observation = y.numpy().copy()
         if keep_signals:
             r.commanded_angle = np.asarray(rec.commanded_angle_deg)
             r.times = np.asarray(rec.times)
@@ -583,6 +585,29 @@ def _botorch_peer(obj, box: ActionBox, time_cap_s: float, seed: int):
     t0 = time.perf_counter()
     x, v = optimize_acqf(_MI(obj), bounds=bounds, q=1, num_restarts=8, raw_samples=64, timeout_sec=time_cap_s)
     return {"ms": (time.perf_counter() - t0) * 1e3, "mi": float(v), "x": x.reshape(-1).tolist()}
+
+
+def _replay_update_ms(gp: GP, runs: list[RunResult], repeats: int = 3) -> float | None:
+    """Median belief-update time with the rig and the action search out of the loop.
+
+    The runs' (action, observation) sequences are fed again to fresh beliefs, ``repeats`` times;
+    in the loop itself each update follows a simulated recording and an action search that evict
+    the state from the cache, which is the other figure the benchmark reports.
+    """
+    seqs = [[(torch.tensor([st.frequency_hz, st.angle_deg], dtype=torch.float64),
+              torch.as_tensor(st.observation, dtype=torch.float64)) for st in r.steps]
+            for r in runs if all(st.observation is not None for st in r.steps)]
+    if not seqs:
+        return None
+    times = []
+    for _ in range(repeats):
+        for seq in seqs:
+            rb = RunBelief(gp, runs[0].prior)
+            for x, y in seq:
+                t0 = time.perf_counter()
+                rb.update(x, y)
+                times.append((time.perf_counter() - t0) * 1e3)
+    return float(np.median(times))
 
 
 def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out_dir=None,
@@ -682,6 +707,7 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
     speed = {
         "active_select_ms_median": strategies.get("active", {}).get("select_ms_median"),
         "belief_update_ms_median": float(np.median([st.update_ms for rs in runs.values() for r in rs for st in r.steps])),
+        "belief_update_ms_replay_median": _replay_update_ms(gp, runs.get("active", [])),
         "optimizer_vs_grid": opt_rows,
         "ours_ratio_min": float(min(r["ours_ratio"] for r in opt_rows)),
         "ours_ratio_median": float(np.median([r["ours_ratio"] for r in opt_rows])),
@@ -733,7 +759,10 @@ def format_benchmark(result: dict):
              "landscape: " + ", ".join(f"{k} max/median={v['max_over_median']:.1f} argmax={v['argmax']}"
                                        for k, v in result["landscape"].items()),
              f"active select median {sp['active_select_ms_median']} ms; belief update median "
-             f"{sp['belief_update_ms_median']:.3f} ms; optimizer reaches {100 * sp['ours_ratio_min']:.2f}% (min) / "
+             f"{sp['belief_update_ms_median']:.3f} ms in the loop"
+             + (f", {sp['belief_update_ms_replay_median']:.3f} ms replayed alone"
+                if sp.get("belief_update_ms_replay_median") is not None else "")
+             + f"; optimizer reaches {100 * sp['ours_ratio_min']:.2f}% (min) / "
              f"{100 * sp['ours_ratio_median']:.2f}% (median) of the 201x201 grid max in {sp['ours_ms_median']:.1f} ms"]
     if "botorch_ms_median" in sp:
         lines.append(f"BoTorch optimize_acqf (8 restarts, 64 raw samples, same cap): {sp['botorch_ms_median']:.0f} ms, "
