@@ -108,7 +108,7 @@ def test_grasp_bias_fit_recovers_the_model():
         estimate_grasp_bias(R[:5], acts[:5], np.arange(5), 1.0)  # no session with two recordings
 
 
-@pytest.fixture(scope="module", params=["grasp", "grasp+discrepancy"])
+@pytest.fixture(scope="module", params=["grasp", "grasp+discrepancy", "grasp+discrepancy+long"])
 def biased_gp(request):
     """A small sensor-like GP over [θ, f, φ] with E=3 outputs and a noise model in its meta:
     the grasp offset alone, or with an action-dependent discrepancy offset as a second component."""
@@ -123,11 +123,12 @@ def biased_gp(request):
     nv = float(gp.params.noise_var)
     N = nv * torch.tensor([[1.0, 0.3, 0.1], [0.3, 1.0, 0.2], [0.1, 0.2, 1.0]], dtype=F64)
     bias = GraspBias(N, 0.5 * N, (0.1, 8.0))
-    if request.param == "grasp+discrepancy":
+    if request.param.startswith("grasp+discrepancy"):
         fn, an = torch.linspace(0.3, 1.1, 5, dtype=F64), torch.linspace(-25, 25, 3, dtype=F64)
         var = 0.02 + 0.3 * nv * (fn[:, None] - 0.3) * torch.ones(1, 3, dtype=F64)
         Sd = torch.tensor([[1.0, -0.2, 0.0], [-0.2, 1.0, 0.4], [0.0, 0.4, 1.0]], dtype=F64)
-        bias = GraspBias(N, 0.5 * N, (0.1, 8.0), Sd, (0.25, 30.0), ScaleField(fn, an, var))
+        long = (0.4, (1.5, 90.0)) if request.param.endswith("long") else (0.0, None)
+        bias = GraspBias(N, 0.5 * N, (0.1, 8.0), Sd, (0.25, 30.0), ScaleField(fn, an, var), *long)
     gp.meta = {**gp.meta, "grasp_bias": bias.to_meta()}
     return gp
 
@@ -246,3 +247,43 @@ def test_discrepancy_field_from_repeated_actions():
     assert np.all(np.abs(np.array(by_f) - np.array(true_f)) <= 5 * 0.2 * np.array(true_f) + 0.1)
     assert float(np.mean(np.diag(Sd.numpy()))) == pytest.approx(1.0)
     assert estimate_discrepancy(R[:30], acts[:30], groups[:30], LO, HI, (0.05, 40.0)) is None
+
+
+def test_discrepancy_correlation_share_is_recovered():
+    """Offsets drawn from the mixture model itself: per stratum (a liquid) a part that varies over the
+    action (SE, the given lengthscale) plus a part shared by every action of that stratum (share
+    w = 0.4), times sqrt(v(x)); the fitted long-range share and lengthscale recover it."""
+    rng = np.random.default_rng(12)
+    f = np.linspace(LO[0], HI[0], 7)
+    a = np.linspace(LO[1], HI[1], 7)
+    F, A = np.meshgrid(f, a, indexing="ij")
+    grid = np.column_stack([F.ravel(), A.ravel()])
+    ls = np.array([0.1, 10.0])
+    Lp = np.linalg.cholesky(np.exp(-0.5 * ((((grid[:, None] - grid[None]) / ls) ** 2).sum(-1))) + 1e-9 * np.eye(49))
+    v = 0.5 + ((grid[:, 0] - 0.3) / 0.8)
+    E, reps, n_strata, w = 4, 4, 40, 0.4
+    R, acts, groups, strata = [], [], [], []
+    for st in range(n_strata):
+        short = Lp @ rng.standard_normal((49, E))
+        long = np.repeat(rng.standard_normal((1, E)), 49, axis=0)
+        offset = np.sqrt(v)[:, None] * (math.sqrt(1 - w) * short + math.sqrt(w) * long)
+        R.append(np.repeat(offset, reps, axis=0) + 0.5 * rng.standard_normal((49 * reps, E)))
+        acts.append(np.repeat(grid, reps, axis=0))
+        groups.append(st * reps + np.tile(np.arange(reps), 49))
+        strata.append(np.full(49 * reps, st))
+    Sd, ls_out, field, info = estimate_discrepancy(np.vstack(R), np.vstack(acts), np.concatenate(groups), LO, HI,
+                                                   tuple(ls), smooth_cells=0.0, strata=np.concatenate(strata),
+                                                   max_pairs=20_000)
+    # the shared part is one E-vector per stratum: 40 x 4 = 160 chi-square dof, relative SE of its
+    # variance ~ sqrt(2/160) = 0.11, i.e. ~0.05 on w; 4 SE
+    assert abs(info["long_share"] - w) <= 0.2
+    # the shared part is constant over the box: its fitted lengthscale is longer than the box
+    assert info["long_lengthscale"][0] >= HI[0] - LO[0] and info["long_lengthscale"][1] >= HI[1] - LO[1]
+    # the same data as one stratum per session's liquid is kept apart: no pairs across strata
+    assert info["correlation_pairs"] > 0
+    fit = GraspBias(torch.eye(E, dtype=F64), 0.5 * torch.eye(E, dtype=F64), (0.1, 8.0), Sd, ls_out, field,
+                    info["long_share"], tuple(info["long_lengthscale"]))
+    back = GraspBias.from_meta(fit.to_meta(), E)
+    assert back.disc_long_share == pytest.approx(info["long_share"]) and back.components[1].long_share > 0
+    with pytest.raises(ModelFileError):
+        GraspBias.from_meta({**fit.to_meta(), "disc_long_share": 1.5}, E)

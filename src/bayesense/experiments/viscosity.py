@@ -124,7 +124,7 @@ def train_sensor_model(
         grasp_bias: fit the within-grasp error correlation (needs grasp sessions: the simulated rig,
             or a user table with a grasp column).
         discrepancy: with ``grasp_bias``, also fit the model's error at an unseen liquid from
-            leave-one-liquid-out residuals of the interior training liquids (:func:`_discrepancy`).
+            leave-one-liquid-out residuals of every training liquid (:func:`_discrepancy`).
 
     Choices within the paper's protocol (5070 recordings, 297 grid-initialized pseudo-inputs,
     shared hyperparameters, FITC and VFE compared on held-out NLL):
@@ -196,7 +196,10 @@ def train_sensor_model(
             disc = _discrepancy(gp, Xt, Yt, gtrain, seed)
             if disc is not None:
                 Sd, lsd, field, bias_info["discrepancy"] = disc
-                fit = dataclasses.replace(fit, disc_cov=Sd, disc_lengthscale=lsd, disc_scale=field)
+                dinfo = bias_info["discrepancy"]
+                fit = dataclasses.replace(fit, disc_cov=Sd, disc_lengthscale=lsd, disc_scale=field,
+                                          disc_long_share=dinfo["long_share"],
+                                          disc_long_lengthscale=tuple(dinfo["long_lengthscale"]))
         bias_meta = fit.to_meta()
     gp.meta = {
         "experiment": EXPERIMENT,
@@ -221,13 +224,25 @@ def train_sensor_model(
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
 
 
-def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int):
-    """Leave-one-liquid-out residuals of the interior θ levels → the model-discrepancy offset.
+DISCREPANCY_FOLDS = "all"  # "all": every training liquid left out in turn; "interior": only the inner ones
 
-    Each interior training level (not the lowest or highest: an unseen liquid in the trained range
-    is an interpolation) is predicted by the model conditioned on the other levels only, with the
+
+def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, folds: str | None = None):
+    """Leave-one-liquid-out residuals → the model-discrepancy offset.
+
+    Each training level (``folds="all"``, the default :data:`DISCREPANCY_FOLDS`; ``"interior"``:
+    only the inner ones) is predicted by the model conditioned on the other levels only, with the
     fitted hyperparameters and pseudo-inputs (:func:`bayesense.models.gp.build_params`); the
-    residuals go to :func:`.viscosity_noise.estimate_discrepancy`. None with fewer than 3 levels.
+    residuals go to :func:`.viscosity_noise.estimate_discrepancy`, one stratum per left-out
+    liquid. None with fewer than 3 levels.
+
+    Why every fold, not only the interior ones (an unseen viscosity inside the trained range looks
+    like an interpolation): the model's θ axis is not density-free. The three training liquids
+    tie viscosity to density (water 998, motor oil 875, glycerine 1260 kg/m³), and the slosh mode
+    moves with the fill height of 160 g, so an unseen liquid whose density departs from that tie
+    (a glycerol–water mix, 1060–1250 kg/m³) is off the model's liquid line, much as an
+    extrapolation is. With the interior fold only (motor oil), the variance was ~2.3× smaller
+    and the estimator overconfident on such mixes (95 % coverage 0.50 over 2–600 cSt).
     """
     from ..models.gp import build_params
     from .viscosity_noise import estimate_discrepancy
@@ -236,8 +251,9 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int):
     levels = np.unique(np.round(th, 9))
     if levels.size < 3:
         return None
-    R, A, G = [], [], []
-    for lv in levels[1:-1]:
+    folds = folds or DISCREPANCY_FOLDS
+    R, A, G, L = [], [], [], []
+    for lv in (levels if folds == "all" else levels[1:-1]):
         m = np.abs(th - lv) < 1e-8
         p = build_params(X[~m], Y[~m], gp.hyper, kind=gp.kind,
                          inducing=gp.params.support if gp.kind != "exact" else None)
@@ -246,8 +262,10 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int):
         R.append((Y[m] - mu).numpy())
         A.append(X[m, 1:].numpy())
         G.append(np.asarray(groups)[m])
+        L.append(np.full(int(m.sum()), lv))
     ls = [float(v) for v in gp.params.lengthscale[1:]]
-    return estimate_discrepancy(np.vstack(R), np.vstack(A), np.concatenate(G), BOX.lower, BOX.upper, ls)
+    return estimate_discrepancy(np.vstack(R), np.vstack(A), np.concatenate(G), BOX.lower, BOX.upper, ls,
+                                strata=np.concatenate(L), seed=seed)
 
 
 def model_observation(gp: GP, features, action=None) -> torch.Tensor:

@@ -38,8 +38,10 @@ misses, measured on the simulated rig (and true of any re-grasped bottle):
      :math:`\Sigma_w = \Sigma_\text{noise} - \Sigma_b`, with :math:`\Sigma_\text{noise}` the GP's noise
      level with the measured correlation between neighbouring spectral bins, ≈ 0.5–0.8);
    * the model's discrepancy at a liquid it was not trained on (:func:`estimate_discrepancy`: an
-     action-dependent variance :math:`v_d(x)` from leave-one-liquid-out residuals of the interior
-     training liquid, the GP's action lengthscales).
+     action-dependent variance :math:`v_d(x)` from leave-one-liquid-out residuals of every
+     training liquid in turn, and a correlation over the action that mixes the GP's action
+     lengthscales with a fitted long-range part: a liquid the model has not seen tends to be
+     "off" in the same direction over much of the box).
 
    The moments stay exact: the offsets enter linearly and are jointly Gaussian with :math:`\theta`,
    so :math:`E[b \mid \theta]` is linear in :math:`\theta` and
@@ -258,14 +260,31 @@ ho(x, x')\,\Sigma`."""
     cov: torch.Tensor  # (E, E) Σ
     lengthscale: tuple[float, float]
     scale: ScaleField | None = None  # v(x); None: 1
+    long_share: float = 0.0  # w: ρ = (1 - w) SE(ℓ) + w SE(ℓ_long)
+    long_lengthscale: tuple[float, float] | None = None
 
     def var_at(self, x: torch.Tensor) -> torch.Tensor:
         return torch.ones(x.shape[:-1], dtype=F64) if self.scale is None else self.scale.at(x)
 
+    def corr(self, x: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
+        """Correlation ρ(x, X) of the offsets (before the scale), broadcast over the last dim."""
+        k = torch.exp(-0.5 * ((x - X) / torch.as_tensor(self.lengthscale, dtype=F64)).pow(2).sum(-1))
+        if self.long_share > 0:
+            k2 = torch.exp(-0.5 * ((x - X) / torch.as_tensor(self.long_lengthscale, dtype=F64)).pow(2).sum(-1))
+            k = (1.0 - self.long_share) * k + self.long_share * k2
+        return k
+
+    def corr_np(self, x: np.ndarray, X: np.ndarray) -> np.ndarray:
+        """:meth:`corr` in numpy (the filter's hot path)."""
+        k = np.exp(-0.5 * (((x - X) / np.asarray(self.lengthscale)) ** 2).sum(-1))
+        if self.long_share > 0:
+            k2 = np.exp(-0.5 * (((x - X) / np.asarray(self.long_lengthscale)) ** 2).sum(-1))
+            k = (1.0 - self.long_share) * k + self.long_share * k2
+        return k
+
     def kernel(self, x: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
         """Scalar kernel between ``x`` ``(..., 2)`` and ``X`` ``(K, 2)`` → ``(..., K)``."""
-        ls = torch.as_tensor(self.lengthscale, dtype=F64)
-        k = torch.exp(-0.5 * ((x.unsqueeze(-2) - X) / ls).pow(2).sum(-1))
+        k = self.corr(x.unsqueeze(-2), X)
         if self.scale is not None:
             k = k * (self.scale.at(x).unsqueeze(-1) * self.scale.at(X)).clamp_min(0).sqrt()
         return k
@@ -288,6 +307,8 @@ class GraspBias:
     disc_cov: torch.Tensor | None = None
     disc_lengthscale: tuple[float, float] | None = None
     disc_scale: ScaleField | None = None
+    disc_long_share: float = 0.0
+    disc_long_lengthscale: tuple[float, float] | None = None
 
     @property
     def white_cov(self) -> torch.Tensor:
@@ -298,13 +319,9 @@ class GraspBias:
         """The persistent offsets: the grasp's, then the model discrepancy's (if fitted)."""
         out = [OffsetComponent(self.bias_cov, self.lengthscale)]
         if self.disc_cov is not None:
-            out.append(OffsetComponent(self.disc_cov, self.disc_lengthscale, self.disc_scale))
+            out.append(OffsetComponent(self.disc_cov, self.disc_lengthscale, self.disc_scale,
+                                       self.disc_long_share, self.disc_long_lengthscale))
         return out
-
-    def rho(self, x: torch.Tensor, x_prev: torch.Tensor, lengthscale=None) -> torch.Tensor:
-        """Correlation of the offsets at ``x`` ``(..., 2)`` and ``x_prev`` (broadcast)."""
-        ls = torch.as_tensor(self.lengthscale if lengthscale is None else lengthscale, dtype=F64)
-        return torch.exp(-0.5 * ((x - x_prev) / ls).pow(2).sum(-1))
 
     def to_meta(self) -> dict:
         d = {"noise_cov": self.noise_cov.tolist(), "bias_cov": self.bias_cov.tolist(),
@@ -313,6 +330,9 @@ class GraspBias:
             d.update({"disc_cov": self.disc_cov.tolist(), "disc_lengthscale": list(self.disc_lengthscale)})
             if self.disc_scale is not None:
                 d["disc_scale"] = self.disc_scale.to_meta()
+            if self.disc_long_share > 0:
+                d.update({"disc_long_share": float(self.disc_long_share),
+                          "disc_long_lengthscale": list(self.disc_long_lengthscale)})
         return d
 
     @classmethod
@@ -323,20 +343,26 @@ class GraspBias:
                     (float(d["lengthscale"][0]), float(d["lengthscale"][1])),
                     None if disc is None else torch.tensor(disc, dtype=F64),
                     None if disc is None else (float(d["disc_lengthscale"][0]), float(d["disc_lengthscale"][1])),
-                    None if d.get("disc_scale") is None else ScaleField.from_meta(d["disc_scale"]))
+                    None if d.get("disc_scale") is None else ScaleField.from_meta(d["disc_scale"]),
+                    float(d.get("disc_long_share", 0.0)),
+                    None if d.get("disc_long_lengthscale") is None
+                    else (float(d["disc_long_lengthscale"][0]), float(d["disc_long_lengthscale"][1])))
         except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
             raise ModelFileError(f"the model's noise-model entry is malformed ({exc})") from exc
         covs = [g.noise_cov, g.bias_cov] + ([] if g.disc_cov is None else [g.disc_cov])
-        lss = [g.lengthscale] + ([] if g.disc_cov is None else [g.disc_lengthscale])
+        lss = ([g.lengthscale] + ([] if g.disc_cov is None else [g.disc_lengthscale])
+               + ([g.disc_long_lengthscale] if g.disc_long_share > 0 else []))
         ok = (all(c.shape == (E, E) and bool(torch.isfinite(c).all()) for c in covs)
-              and all(math.isfinite(v) and v > 0 for ls in lss for v in ls))
+              and all(ls is not None and math.isfinite(v) and v > 0 for ls in lss for v in ls)
+              and 0.0 <= g.disc_long_share <= 1.0)
         if ok:
             ok = (float(torch.linalg.eigvalsh(g.white_cov).min()) > 0
                   and float(torch.linalg.eigvalsh(g.bias_cov).min()) >= -1e-12
                   and (g.disc_cov is None or float(torch.linalg.eigvalsh(g.disc_cov).min()) >= -1e-12))
         if not ok:
             raise ModelFileError(f"the model's noise-model entry is invalid: covariances must be {E}x{E}, "
-                                 "0 <= bias_cov < noise_cov, disc_cov >= 0, lengthscales > 0")
+                                 "0 <= bias_cov < noise_cov, disc_cov >= 0, lengthscales > 0, "
+                                 "0 <= disc_long_share <= 1")
         return g
 
 
@@ -423,8 +449,23 @@ def estimate_grasp_bias(residuals, actions, groups, noise_var: float, max_share:
     return fit, info
 
 
+def _nnls2(g11: float, g12: float, g22: float, b1: float, b2: float) -> tuple[float, np.ndarray]:
+    """min ‖y - c₁k₁ - c₂k₂‖² over c ≥ 0 from the normal equations: ``(SSE - ‖y‖², c)``."""
+    cands = []
+    det = g11 * g22 - g12 * g12
+    if det > 1e-300:
+        c = np.array([(g22 * b1 - g12 * b2) / det, (g11 * b2 - g12 * b1) / det])
+        if (c >= 0).all():
+            cands.append(c)
+    cands += [np.array([max(b1 / g11, 0.0) if g11 > 0 else 0.0, 0.0]),
+              np.array([0.0, max(b2 / g22, 0.0) if g22 > 0 else 0.0])]
+    G, b = np.array([[g11, g12], [g12, g22]]), np.array([b1, b2])
+    return min(((float(c @ G @ c - 2 * c @ b), c) for c in cands), key=lambda t: t[0])
+
+
 def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengthscale,
-                         nodes: tuple[int, int] = (13, 13), smooth_cells: float = 0.7, min_groups: int = 20):
+                         nodes: tuple[int, int] = (13, 13), smooth_cells: float = 0.7, min_groups: int = 20,
+                         strata=None, seed: int = 0, max_pairs: int = 200_000):
     r"""The model's error at a liquid it was not trained on, as a persistent, action-dependent offset.
 
     ``residuals`` are leave-one-liquid-out residuals: a liquid's recordings against the model
@@ -435,11 +476,26 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
     densities (fill heights) do to the slosh mode. It is large near the drive harmonics' resonance
     and small elsewhere, so its variance is a field :math:`v(x)` over the action box (per node of a
     grid, smoothed, clipped at 0); its shape across outputs :math:`\Sigma_d` (mean diagonal 1) is the
-    mean of the same products as matrices, and it varies over the action like the model does
-    (``lengthscale``: the GP's action lengthscales).
+    mean of the same products as matrices.
+
+    Its correlation over the action is a mixture
+    :math:`\rho(x, x') = (1 - w)\,\mathrm{SE}_\ell + w\,\mathrm{SE}_{\ell_L}`: a part that varies
+    like the model does (``lengthscale``: the GP's action lengthscales) and a long-range part, the
+    liquid being "off" in the same direction over much of the box (for the viscosity model,
+    leave-one-liquid-out pair products keep ~⅓ of their lag-0 value at 0.2–0.4 Hz apart). ``w`` and
+    :math:`\ell_L` are fitted by non-negative least squares to
+    :math:`\overline{r_i r_j} \approx \sqrt{v(x_i) v(x_j)}\,\rho(x_i, x_j)` over up to
+    ``max_pairs`` random pairs of recordings per stratum from different sessions (``seed``), with
+    :math:`\ell_L` on a grid up to 2.5× the box.
+
+    ``strata`` (optional, one label per row, e.g. the left-out liquid): pairs are formed only
+    within a stratum, so residuals of different liquids at the same action are never multiplied;
+    the field and Σ_d then pool every stratum's pairs.
 
     Returns:
-        ``(Σ_d, lengthscale, ScaleField, info)``, or None without ``min_groups`` repeated actions.
+        ``(Σ_d, lengthscale, ScaleField, info)``, or None without ``min_groups`` repeated actions;
+        ``info["long_share"]`` and ``info["long_lengthscale"]`` are the mixture's ``w`` and
+        :math:`\ell_L`.
     """
     from scipy.ndimage import gaussian_filter
 
@@ -447,6 +503,9 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
     A = np.asarray(actions, float).reshape(-1, 2)
     g = np.asarray(groups).reshape(-1)
     key = np.round(A * 1e6).astype(np.int64)
+    if strata is not None:
+        _, st = np.unique(np.asarray(strata).reshape(-1), return_inverse=True)
+        key = np.column_stack([key, st.reshape(-1)])
     _, inv = np.unique(key, axis=0, return_inverse=True)
     inv = inv.reshape(-1)
     nf, na = nodes
@@ -492,8 +551,41 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
     Sd = _psd_clip(M / n_pairs)
     Sd = Sd / max(float(np.mean(np.diag(Sd))), 1e-300)
     field = ScaleField(torch.tensor(fn, dtype=F64), torch.tensor(an, dtype=F64), torch.tensor(var, dtype=F64))
+    # the correlation over the action: random pairs of recordings (different sessions, same stratum)
+    rng = np.random.default_rng(seed)
+    st_all = np.zeros(R.shape[0], np.int64) if strata is None else np.unique(
+        np.asarray(strata).reshape(-1), return_inverse=True)[1].reshape(-1)
+    vx = field.at(torch.tensor(A, dtype=F64)).clamp_min(0).numpy()
+    prods, dists, scales = [], [], []
+    for sv in np.unique(st_all):
+        rows = np.flatnonzero(st_all == sv)
+        if rows.size < 2:
+            continue
+        i = rng.integers(0, rows.size, 2 * max_pairs)
+        j = rng.integers(0, rows.size, 2 * max_pairs)
+        ok = (i != j) & (g[rows[i]] != g[rows[j]])
+        i, j = rows[i[ok][:max_pairs]], rows[j[ok][:max_pairs]]
+        prods.append((R[i] * R[j]).mean(1))
+        dists.append(np.abs(A[i] - A[j]))
+        scales.append(np.sqrt(vx[i] * vx[j]))
+    prod, dist, scl = np.concatenate(prods), np.concatenate(dists), np.concatenate(scales)
+    k1 = scl * np.exp(-0.5 * ((dist / np.asarray(lengthscale, dtype=float)) ** 2).sum(1))
+    span = np.asarray(box_upper, float) - np.asarray(box_lower, float)
+    best = None
+    d2f, d2a = dist[:, 0] ** 2, dist[:, 1] ** 2
+    g11, b1 = float(k1 @ k1), float(k1 @ prod)
+    for lf in np.geomspace(span[0] / 40, 2.5 * span[0], 25):
+        for la in np.geomspace(span[1] / 50, 8.0 * span[1], 25):
+            k2 = scl * np.exp(-0.5 * (d2f / lf**2 + d2a / la**2))
+            sse, coef = _nnls2(g11, float(k1 @ k2), float(k2 @ k2), b1, float(k2 @ prod))
+            if best is None or sse < best[0]:
+                best = (sse, coef, float(lf), float(la))
+    _, coef, lf, la = best
+    share = float(coef[1] / coef.sum()) if coef.sum() > 0 else 0.0
     info = {"pairs": n_pairs, "actions": n_groups, "var_mean": float(var.mean()), "var_max": float(var.max()),
-            "lengthscale": [float(v) for v in lengthscale]}
+            "lengthscale": [float(v) for v in lengthscale], "long_share": share,
+            "long_lengthscale": [lf, la], "correlation_pairs": int(prod.size),
+            "lag0_scale": float(coef.sum())}
     return torch.tensor(Sd, dtype=F64), (float(lengthscale[0]), float(lengthscale[1])), field, info
 
 
@@ -537,7 +629,6 @@ class RunBelief:
             self._adjust = self.bias.white_cov - gp.params.noise_var * torch.eye(self.E, dtype=F64)
             self.comps = self.bias.components
             self.C = len(self.comps)
-            self._ls_np = [np.asarray(comp.lengthscale, dtype=float) for comp in self.comps]
             self._cov_np = [comp.cov.numpy() for comp in self.comps]
             self._adjust_np = self._adjust.numpy()
             self._H = torch.cat([torch.eye(self.E, dtype=F64)] * self.C, dim=1)  # (E, C E): sum of components
@@ -567,7 +658,7 @@ class RunBelief:
         comp = self.comps[c]
         X = self.actions.numpy()
         K = X.shape[0]
-        Pc = np.exp(-0.5 * ((((X[:, None, :] - X[None, :, :]) / self._ls_np[c]) ** 2).sum(-1)))
+        Pc = comp.corr_np(X[:, None, :], X[None, :, :])
         if comp.scale is None:
             sv = np.ones(K)
         else:
@@ -626,7 +717,7 @@ class RunBelief:
             P = self.state.cov.numpy()
         X = self.actions.numpy()
         if K:
-            rho = [np.exp(-0.5 * (((x - X) / ls) ** 2).sum(1)) for ls in self._ls_np]  # (K,) each
+            rho = [comp.corr_np(x, X) for comp in self.comps]  # (K,) each
             k = int(np.argmax(rho[0]))
             if min(float(r[k]) for r in rho) >= REUSE_RHO:
                 return m, (P if in_place else P.copy()), X, k
@@ -767,7 +858,7 @@ class BiasedInformationObjective:
         if self.K:
             a, fresh = [], 0.0
             for c, comp in enumerate(self.comps):
-                p = self.bias.rho(x.unsqueeze(-2), self.actions, comp.lengthscale)  # (..., K)
+                p = comp.corr(x.unsqueeze(-2), self.actions)  # (..., K)
                 if comp.scale is None:
                     vx = 1.0
                 else:
