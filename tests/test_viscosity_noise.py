@@ -247,6 +247,10 @@ def test_discrepancy_field_from_repeated_actions():
     assert np.all(np.abs(np.array(by_f) - np.array(true_f)) <= 5 * 0.2 * np.array(true_f) + 0.1)
     assert float(np.mean(np.diag(Sd.numpy()))) == pytest.approx(1.0)
     assert estimate_discrepancy(R[:30], acts[:30], groups[:30], LO, HI, (0.05, 40.0)) is None
+    # the filter's scalar lookup equals the batched one, inside and (clamped) outside the box
+    pts = np.vstack([rng.uniform([0.2, -30.0], [1.2, 30.0], (50, 2)), [LO, HI]])
+    ref = field.at(torch.as_tensor(pts)).numpy()
+    np.testing.assert_allclose([field.at_float(f, a) for f, a in pts], ref, rtol=1e-13, atol=1e-15)
 
 
 def test_discrepancy_correlation_share_is_recovered():
