@@ -224,14 +224,10 @@ def train_sensor_model(
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
 
 
-DISCREPANCY_FOLDS = "all"  # "all": every training liquid left out in turn; "interior": only the inner ones
-
-
-def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, folds: str | None = None):
+def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, folds: str = "all"):
     """Leave-one-liquid-out residuals → the model-discrepancy offset.
 
-    Each training level (``folds="all"``, the default :data:`DISCREPANCY_FOLDS`; ``"interior"``:
-    only the inner ones) is predicted by the model conditioned on the other levels only, with the
+    Each training level (``folds="all"``; ``"interior"``: only the inner ones) is predicted by the model conditioned on the other levels only, with the
     fitted hyperparameters and pseudo-inputs (:func:`bayesense.models.gp.build_params`); the
     residuals go to :func:`.viscosity_noise.estimate_discrepancy`, one stratum per left-out
     liquid. None with fewer than 3 levels.
@@ -251,7 +247,8 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, fo
     levels = np.unique(np.round(th, 9))
     if levels.size < 3:
         return None
-    folds = folds or DISCREPANCY_FOLDS
+    if folds not in ("all", "interior"):
+        raise ConfigError(f"folds must be 'all' or 'interior'; got {folds!r}")
     R, A, G, L = [], [], [], []
     for lv in (levels if folds == "all" else levels[1:-1]):
         m = np.abs(th - lv) < 1e-8

@@ -622,7 +622,6 @@ class RunBelief:
         self.E = gp.output_dim
         pm, pv = prior
         self.model = observation_model(gp)  # θ static, y = f(θ, x) + ε: paper Eqs. 6–7
-        self._theta_obs = self.model.observation
         self.state = Gaussian(torch.tensor([pm], dtype=F64), torch.tensor([[pv]], dtype=F64))
         self.actions = torch.zeros(0, 2, dtype=F64)  # visited actions, one block each
         if self.bias is not None:
@@ -631,7 +630,6 @@ class RunBelief:
             self.C = len(self.comps)
             self._cov_np = [comp.cov.numpy() for comp in self.comps]
             self._adjust_np = self._adjust.numpy()
-            self._H = torch.cat([torch.eye(self.E, dtype=F64)] * self.C, dim=1)  # (E, C E): sum of components
 
     @property
     def theta(self) -> Gaussian:
@@ -766,11 +764,6 @@ class RunBelief:
         P2[n:, n:] = 0.5 * (V_new + V_new.T)
         return np.concatenate([m, m_new]), P2, np.concatenate([X, x.reshape(1, 2)]), K
 
-    def _with_block(self, x: torch.Tensor) -> tuple[Gaussian, torch.Tensor, int]:
-        """The state with the offset block of action ``x`` (appended if new), the actions, the block index."""
-        m, P, X, k = self._extend(torch.as_tensor(x, dtype=F64).detach().reshape(2).numpy())
-        return Gaussian(torch.from_numpy(m), torch.from_numpy(P)), torch.from_numpy(X), k
-
     def _predict(self, x: torch.Tensor, in_place: bool = False):
         m, P, X, k = self._extend(x.numpy(), in_place)
         E, C = self.E, self.C
@@ -847,10 +840,11 @@ class BiasedInformationObjective:
         C = run.C
         if K:
             idx = torch.cat([run.comp_index(c) for c in range(C)])  # component-major, then block, then output
-            self.Pinv = [torch.linalg.inv(run.P(c)) for c in range(C)]
+            priors = [run._prior_np(c) for c in range(C)]  # the filter's cached (P_c, P_c^-1, sqrt v_c(X))
+            self.Pinv = [torch.from_numpy(pr[1]) for pr in priors]
+            self.sX = [torch.from_numpy(pr[2]) for pr in priors]
             self.C_tb = st.cov[0, idx].reshape(C * K, E)  # Cov[θ, b_c(x_k)]
             self.C_bb = st.cov[idx][:, idx].reshape(C * K, E * C * K * E)  # rows: (c, k); cols: (i, d, l, j)
-            self.sX = [None if comp.scale is None else comp.scale.at(self.actions) for comp in self.comps]
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E)
@@ -863,7 +857,7 @@ class BiasedInformationObjective:
                     vx = 1.0
                 else:
                     vx = comp.scale.at(x)
-                    p = p * (vx.unsqueeze(-1) * self.sX[c]).clamp_min(0).sqrt()
+                    p = p * vx.clamp_min(0).sqrt().unsqueeze(-1) * self.sX[c]
                 a.append(p @ self.Pinv[c])
                 fresh = fresh + (vx - (a[c] * p).sum(-1)).clamp_min(0.0)[..., None, None] * comp.cov
             a = torch.cat(a, dim=-1)  # (..., C K)
