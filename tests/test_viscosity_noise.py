@@ -150,7 +150,6 @@ def test_predicted_observation_moments_match_monte_carlo(biased_gp):
     rb = _history(gp, HISTORY)
     assert rb.num_blocks == 3  # the repeat reused its block
     E = 3
-    CE = rb.C * E
     for x in ((0.9, 11.0), (0.6, 0.0), (1.05, -20.0)):
         st, acts, ym, S, C = rb.predict_observation(torch.tensor(x, dtype=F64))
         k = int(torch.argmin(((acts - torch.tensor(x, dtype=F64)) ** 2).sum(-1)))
@@ -163,7 +162,7 @@ def test_predicted_observation_moments_match_monte_carlo(biased_gp):
         latent = (fv - gp.params.noise_var).clamp_min(0).reshape(M, -1)  # (M, 1) or (M, E)
         f = fm + latent.sqrt() * torch.randn(M, E, generator=gen, dtype=F64)
         Lw = torch.linalg.cholesky(rb.bias.white_cov)
-        offset = s[:, 1 + k * CE:1 + (k + 1) * CE].reshape(M, rb.C, E).sum(1)  # the components' sum
+        offset = s[:, rb.block_index(k)]  # the components' sum
         y = f + offset + torch.randn(M, E, generator=gen, dtype=F64) @ Lw.T
         ybar = y.mean(0)
         se_m = y.std(0) / math.sqrt(M)
@@ -203,6 +202,45 @@ def test_update_is_gaussian_conditioning_and_objective_is_its_mi(biased_gp):
     G = torch.linalg.solve(S, C.T).T
     torch.testing.assert_close(rb.state.mean, st.mean + G @ (y - ym), rtol=0, atol=1e-10)
     torch.testing.assert_close(rb.state.cov, st.cov - G @ C.T, rtol=0, atol=1e-10)
+
+
+def test_offset_sum_state_equals_the_batch_gaussian_with_theta_known(biased_gp):
+    """With θ known (prior variance 1e-12) the model is linear-Gaussian: the observations are jointly
+    N(f(θ, X), blockdiag(GP variance I + white noise) + [K(x_i, x_j)]), K the sum of the components'
+    kernels. The filter's sequential log-likelihoods (each new action's offset sum regressed on the
+    stored sums) must add up to that batch density, and its next-observation moments must equal the
+    batch conditional (exact up to the 1e-9 jitter and θ's 1e-12 variance)."""
+    gp = biased_gp
+    bias = RunBelief(gp, (1.2, 1e-12)).bias
+    comps = bias.components
+    acts = torch.tensor([[0.6, 0.0], [0.9, 10.0], [0.93, 14.0], [0.6, 0.0], [1.0, -20.0], [0.45, 22.0],
+                         [0.91, 11.0]], dtype=F64)  # the 4th repeats the 1st
+    nh = 6
+    T, E = acts.shape[0], 3
+    z = torch.cat([torch.full((T, 1), 1.2, dtype=F64), acts], 1)
+    with torch.no_grad():
+        fm, fv = gp.predict(z)
+    latent = (fv - gp.params.noise_var).clamp_min(0).reshape(T, -1).expand(T, E)
+    Kb = torch.zeros(T * E, T * E, dtype=F64)
+    for comp in comps:
+        Kb += torch.kron(comp.kernel(acts, acts), comp.cov)
+    Sig = Kb + torch.block_diag(*[torch.diag(latent[t]) + bias.white_cov for t in range(T)])
+    gen = torch.Generator().manual_seed(4)
+    y = fm.reshape(-1) + torch.linalg.cholesky(Sig) @ torch.randn(T * E, generator=gen, dtype=F64)
+    rb = RunBelief(gp, (1.2, 1e-12))
+    ll = sum(rb.update(acts[t], y[t * E:(t + 1) * E]) for t in range(nh))
+    h = slice(0, nh * E)
+    ref = torch.distributions.MultivariateNormal(fm.reshape(-1)[h], Sig[h, h]).log_prob(y[h])
+    assert ll == pytest.approx(float(ref), rel=1e-9, abs=1e-7)
+    assert rb.num_blocks == nh - 1  # the repeat reused its block
+    # the next observation: the batch conditional of y_T given y_1..T-1
+    nxt = slice(nh * E, T * E)
+    G = torch.linalg.solve(Sig[h, h], Sig[h, nxt])
+    m_ref = fm.reshape(-1)[nxt] + G.T @ (y[h] - fm.reshape(-1)[h])
+    S_ref = Sig[nxt, nxt] - Sig[nxt, h] @ G
+    _, _, ym, S, _ = rb.predict_observation(acts[nh])
+    torch.testing.assert_close(ym, m_ref, rtol=0, atol=1e-7)
+    torch.testing.assert_close(S, S_ref, rtol=0, atol=1e-7)
 
 
 def test_repeating_an_action_has_diminishing_information(biased_gp):

@@ -64,7 +64,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.linalg import solve_triangular
 
 from ..errors import ConfigError, ModelFileError, ShapeError
 from ..gaussian import Gaussian, cholesky
@@ -598,16 +597,22 @@ REUSE_RHO = 0.999  # an action this correlated with a visited one reuses that ac
 class RunBelief:
     r"""The belief of one estimation run over θ and, when the model has a noise model, the offsets.
 
-    The state is :math:`[\theta, o(x_1), \dots, o(x_K)]`, one block per distinct action visited
-    (an action with correlation ≥ :data:`REUSE_RHO` to a visited one reuses its block). A block
-    holds the offset of every persistent component :math:`c` (the grasp's, and the model's
-    discrepancy when the model has one) at that action, :math:`o(x) = [b_1(x), \dots, b_C(x)]`, and
-    the observation sees their sum. Under the prior each component is a Gaussian process over the
-    action with covariance :math:`\rho_c(x_i, x_j)\,\Sigma_c`, independent of the others, so a new
-    action's component is the linear combination :math:`a_c^\top b_c` of its stored values plus an
-    independent part of covariance :math:`(1 - p_c^\top P_c^{-1} p_c)\Sigma_c`
-    (:math:`p_{c,k} = \rho_c(x, x_k)`, :math:`P_{c,kl} = \rho_c(x_k, x_l)`, :math:`a_c = P_c^{-1}p_c`):
-    appending it keeps every moment exact.
+    The state is :math:`[\theta, s(x_1), \dots, s(x_K)]`, one block of E values per distinct
+    action visited (an action with correlation ≥ :data:`REUSE_RHO` to a visited one reuses its
+    block), where :math:`s(x) = \sum_c b_c(x)` is the sum of the persistent offsets (the grasp's,
+    and the model's discrepancy when the model has one) at that action: the observation sees only
+    the sum. Under the prior each component is a Gaussian process over the action with covariance
+    :math:`k_c(x, x')\,\Sigma_c` (:math:`k_c = \sqrt{v_c(x) v_c(x')}\,\rho_c(x, x')`), independent
+    of the others and of θ, so :math:`s` is a multi-output Gaussian process with covariance
+    :math:`K(x, x') = \sum_c k_c(x, x')\Sigma_c`. The data depend on the offsets only through the
+    stored sums, so a new action's sum given them is the prior regression
+    :math:`s(x) = G^\top s_{1:K} + e`, :math:`G = K_{ss}^{-1} K_{s x}`,
+    :math:`e \sim \mathcal N(0, K(x, x) - K_{xs} K_{ss}^{-1} K_{sx})` independent of everything
+    stored: appending it keeps every moment exact. Holding the sum, not each component, halves the
+    state against one block per component (≤ 221 instead of ≤ 441 values for 20 steps of the
+    viscosity model), which is what the update's cost scales with (its downdate is quadratic in it).
+    :math:`K_{ss}^{-1}` over the stored actions (with a relative jitter of 1e-9 on each block) is
+    kept up to date by a block-inverse step per new action.
 
     Args:
         gp: the sensor model (its meta says whether to whiten and which noise model to use).
@@ -630,6 +635,7 @@ class RunBelief:
             self.C = len(self.comps)
             self._cov_np = [comp.cov.numpy() for comp in self.comps]
             self._adjust_np = self._adjust.numpy()
+            self._kinv = np.zeros((0, 0))  # K_ss^{-1} (regularized): the top-left corner of a capacity buffer
 
     @property
     def theta(self) -> Gaussian:
@@ -640,15 +646,16 @@ class RunBelief:
     def num_blocks(self) -> int:
         return self.actions.shape[0]
 
-    def comp_index(self, c: int, K: int | None = None) -> torch.Tensor:
-        """State indices of component ``c`` over the stored blocks, block-major ``(K E,)``."""
-        K = self.num_blocks if K is None else K
-        E, CE = self.E, self.C * self.E
-        base = 1 + torch.arange(K) * CE + c * E
-        return (base[:, None] + torch.arange(E)[None, :]).reshape(-1)
+    def block_index(self, k: int) -> slice:
+        """State indices of the offset sum at the ``k``-th stored action."""
+        return slice(1 + k * self.E, 1 + (k + 1) * self.E)
 
     def _prior_np(self, c: int):
-        """``(P_c, P_c^{-1}, sqrt v_c(X))`` over the stored actions, numpy (cached per actions array)."""
+        """``(P_c, P_c^{-1}, sqrt v_c(X))`` over the stored actions, numpy (cached per actions array).
+
+        ``P_c`` is component ``c``'s scalar prior kernel :math:`k_c` over the stored actions (with
+        1e-9 jitter); its inverse is not used by the filter, which regresses on the sums.
+        """
         cache = self.__dict__.setdefault("_prior_cache", {})
         hit = cache.get(c)
         if hit is not None and hit[0] is self.actions:
@@ -676,14 +683,23 @@ class RunBelief:
         """Prior kernel matrix of component ``c`` over the stored actions (with 1e-9 jitter)."""
         return torch.from_numpy(self._prior_np(c)[0])
 
+    def prior_offset_cov(self) -> np.ndarray:
+        r"""``K_ss`` ``(K E, K E)``: the prior covariance of the stored offset sums (no jitter)."""
+        K, E = self.num_blocks, self.E
+        out = np.zeros((K * E, K * E))
+        for c in range(self.C):
+            Pc = self._prior_np(c)[0] - 1e-9 * np.eye(K)
+            out += np.kron(Pc, self._cov_np[c])
+        return out
+
     def _buffer(self, size: int) -> torch.Tensor:
         """The capacity buffer whose top-left ``n × n`` corner is the state's covariance (≥ ``size`` square).
 
         Updates happen in place there: a new offset block is written into the spare rows and
         columns beside the current state, and the downdate ``P - W^T W`` is one in-place BLAS call,
-        so an update neither copies nor allocates an n×n array (at n ≈ 400 that traffic cost more than
-        the arithmetic). Hence, as FilterPy's filters overwrite ``P``, a :attr:`state` taken before
-        an update is overwritten by it: copy it to keep it.
+        so an update neither copies nor allocates an n×n array (at n ≈ 200–400 that traffic cost
+        more than the arithmetic). Hence, as FilterPy's filters overwrite ``P``, a :attr:`state`
+        taken before an update is overwritten by it: copy it to keep it.
         """
         B = self.__dict__.get("_buf")
         cov = self.state.cov
@@ -697,86 +713,102 @@ class RunBelief:
         self._buf = B2
         return B2
 
-    def _extend(self, x: np.ndarray, in_place: bool = False):
-        """``(mean, cov, actions, k)``: the state with the offset block of ``x`` (appended if new), numpy.
+    def _kinv_buffer(self, size: int) -> np.ndarray:
+        """The capacity buffer of :math:`K_{ss}^{-1}` (its ``K E`` corner is the current one)."""
+        B = self.__dict__.get("_kbuf")
+        m = self._kinv.shape[0]
+        if B is not None and B.shape[0] >= size and (m == 0 or np.shares_memory(B, self._kinv)):
+            return B
+        cap = max(size, 64, 2 * (0 if B is None else B.shape[0]))
+        B2 = np.empty((cap, cap))
+        B2[:m, :m] = self._kinv
+        self._kbuf = B2
+        return B2
 
-        With ``in_place`` the covariance is the capacity buffer's corner (see :meth:`_buffer`; the
-        current state's values are untouched); otherwise a new array, or the current one when a
-        visited block is reused.
+    def _extend(self, x: np.ndarray, in_place: bool = False):
+        """``(mean, cov, actions, k, grow)``: the state with the offset block of ``x`` (appended if new), numpy.
+
+        ``grow`` is None when a visited block is reused, else ``(G, F^{-1})`` for the block-inverse
+        step of :math:`K_{ss}^{-1}` (:meth:`_commit_kinv`). With ``in_place`` the covariance is the
+        capacity buffer's corner (see :meth:`_buffer`; the current state's values are untouched);
+        otherwise a new array, or the current one when a visited block is reused.
         """
-        K, E, C = self.num_blocks, self.E, self.C
-        CE = C * E
+        K, E = self.num_blocks, self.E
         m = self.state.mean.numpy()
         n = m.shape[0]
         if in_place:
-            Bn = self._buffer(n + CE).numpy()
+            Bn = self._buffer(n + E).numpy()
             P = Bn[:n, :n]
         else:
             P = self.state.cov.numpy()
         X = self.actions.numpy()
+        vx = [1.0 if comp.scale is None else max(comp.scale.at_float(float(x[0]), float(x[1])), 0.0)
+              for comp in self.comps]
+        Kxx = sum(v * S for v, S in zip(vx, self._cov_np, strict=True))
+        jit = 1e-9 * max(float(np.trace(Kxx)) / E, 1e-12)
         if K:
             rho = [comp.corr_np(x, X) for comp in self.comps]  # (K,) each
             k = int(np.argmax(rho[0]))
             if min(float(r[k]) for r in rho) >= REUSE_RHO:
-                return m, (P if in_place else P.copy()), X, k
-            A = np.empty((C, K))
-            fresh = []
+                return m, (P if in_place else P.copy()), X, k, None
+            # K_sx = sum_c k_c(X, x) Σ_c  (K E, E)
+            Ksx = np.zeros((K, E, E))
             for c, comp in enumerate(self.comps):
-                _, Pinv, sv = self._prior_np(c)
-                if comp.scale is None:
-                    p, vx = rho[c], 1.0
-                else:
-                    vx = comp.scale.at_float(float(x[0]), float(x[1]))
-                    p = rho[c] * math.sqrt(max(vx, 0.0)) * sv
-                A[c] = Pinv @ p
-                fresh.append(max(0.0, vx - float(A[c] @ p)))
-            # the new block: o_new[c] = sum_k A[c, k] o_k[c] + an independent part of covariance fresh_c Σ_c
-            Mb = m[1:].reshape(K, C, E)
-            m_new = np.empty((C, E))
-            for c in range(C):
-                m_new[c] = A[c] @ Mb[:, c, :]
-            # Cov[state, o_new]: A (C, K) against each row's (K, C E) blocks, the c-th of each
-            # (one batched BLAS product, on the strided buffer corner without a copy)
-            Pt = torch.from_numpy(P[:, 1:]).reshape(n, K, CE)
-            C_new = (torch.from_numpy(A) @ Pt).reshape(n, C, C, E).diagonal(dim1=1, dim2=2).transpose(1, 2).numpy()
-            Cb = C_new[1:].reshape(K, C, E, C, E)  # [l, d, j, c, i] = Cov[o_l[d, j], o_new[c, i]]
-            V_new = np.empty((C, E, C, E))
-            for d in range(C):
-                V_new[:, :, d, :] = np.tensordot(A[d], Cb[:, d], axes=(0, 0)).transpose(1, 2, 0)
-            V_new = V_new.reshape(CE, CE)
-            for c in range(C):
-                V_new[c * E:(c + 1) * E, c * E:(c + 1) * E] += fresh[c] * self._cov_np[c]
-            m_new, C_new = m_new.reshape(CE), C_new.reshape(n, CE)
+                p = rho[c] if comp.scale is None else rho[c] * math.sqrt(vx[c]) * self._prior_np(c)[2]
+                Ksx += p[:, None, None] * self._cov_np[c]
+            Ksx = Ksx.reshape(K * E, E)
+            # the two (K E)-sized products through torch (zero-copy views, strided corners included):
+            # its thread setting is the one the CLI pins; numpy's BLAS would spread these small
+            # products over threads, whose hand-off costs more than the product
+            t = torch.from_numpy
+            G = (t(self._kinv) @ t(Ksx)).numpy()  # (K E, E): s_new = G^T s + e
+            F = Kxx - Ksx.T @ G
+            F = 0.5 * (F + F.T)
+            m_new = G.T @ m[1:]
+            C_new = (t(P[:, 1:]) @ t(G)).numpy()  # (n, E) Cov[state, s_new]
+            V_new = G.T @ C_new[1:] + F
         else:
-            m_new = np.zeros(CE)
-            C_new = np.zeros((n, CE))
-            V_new = np.zeros((CE, CE))
-            for c, comp in enumerate(self.comps):
-                v = 1.0 if comp.scale is None else comp.scale.at_float(float(x[0]), float(x[1]))
-                V_new[c * E:(c + 1) * E, c * E:(c + 1) * E] = v * self._cov_np[c]
+            G = np.zeros((0, E))
+            F = Kxx
+            m_new = np.zeros(E)
+            C_new = np.zeros((n, E))
+            V_new = Kxx.copy()
+        Freg = F.copy()
+        Freg[np.diag_indices(E)] += jit
+        grow = (G, np.linalg.inv(Freg))
         if in_place:
-            P2 = Bn[:n + CE, :n + CE]
+            P2 = Bn[:n + E, :n + E]
         else:
-            P2 = np.empty((n + CE, n + CE))
+            P2 = np.empty((n + E, n + E))
             P2[:n, :n] = P
         P2[:n, n:] = C_new
         P2[n:, :n] = C_new.T
         P2[n:, n:] = 0.5 * (V_new + V_new.T)
-        return np.concatenate([m, m_new]), P2, np.concatenate([X, x.reshape(1, 2)]), K
+        return np.concatenate([m, m_new]), P2, np.concatenate([X, x.reshape(1, 2)]), K, grow
+
+    def _commit_kinv(self, grow) -> None:
+        r"""Block inverse: :math:`K^{-1} \leftarrow [[K^{-1} + G F^{-1} G^\top, -G F^{-1}], [-F^{-1} G^\top, F^{-1}]]`."""
+        G, Fi = grow
+        m, E = G.shape[0], Fi.shape[0]
+        B = self._kinv_buffer(m + E)
+        GF = G @ Fi
+        if m:
+            torch.from_numpy(B[:m, :m]).addmm_(torch.from_numpy(GF), torch.from_numpy(G.T))
+        B[:m, m:m + E] = -GF
+        B[m:m + E, :m] = -GF.T
+        B[m:m + E, m:m + E] = Fi
+        self._kinv = B[:m + E, :m + E]
 
     def _predict(self, x: torch.Tensor, in_place: bool = False):
-        m, P, X, k = self._extend(x.numpy(), in_place)
-        E, C = self.E, self.C
-        CE = C * E
-        n = m.shape[0]
-        sel = slice(1 + k * CE, 1 + (k + 1) * CE)
+        m, P, X, k, grow = self._extend(x.numpy(), in_place)
+        sel = self.block_index(k)
         mo = scalar_belief_moments(self.gp, float(m[0]), float(P[0, 0]), x)  # f's moments under the θ marginal
-        C_sf = np.outer(P[:, 0], mo.cross_cov[0].numpy() / P[0, 0])  # (n, E) Cov[s, f] by Gaussian conditioning on θ
-        PH = P[:, sel].reshape(n, C, E).sum(1)  # (n, E) Cov[s, sum of the block's offsets]
-        Kbf = C_sf[sel].reshape(C, E, E).sum(0)  # Cov[sum of offsets, f]
-        S = mo.cov.numpy() + self._adjust_np + PH[sel].reshape(C, E, E).sum(0) + Kbf + Kbf.T
-        y_mean = mo.mean.numpy() + m[sel].reshape(C, E).sum(0)
-        return m, P, X, y_mean, 0.5 * (S + S.T), C_sf + PH
+        C_sf = np.outer(P[:, 0], mo.cross_cov[0].numpy() / P[0, 0])  # (n, E) Cov[state, f] by Gaussian conditioning on θ
+        PH = P[:, sel]  # (n, E) Cov[state, offset sum]
+        Kbf = C_sf[sel]  # Cov[offset sum, f]
+        S = mo.cov.numpy() + self._adjust_np + PH[sel] + Kbf + Kbf.T
+        y_mean = mo.mean.numpy() + m[sel]
+        return m, P, X, y_mean, 0.5 * (S + S.T), C_sf + PH, grow
 
     def predict_observation(self, x: torch.Tensor):
         """Exact moments of the next model-space observation at action ``x`` (nothing is changed).
@@ -785,7 +817,7 @@ class RunBelief:
         the belief with the action's offset block in place.
         """
         x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
-        m, P, X, y_mean, S, C = self._predict(x)
+        m, P, X, y_mean, S, C, _ = self._predict(x)
         t = torch.from_numpy
         return Gaussian(t(m), t(P)), t(X), t(y_mean), t(S), t(C)
 
@@ -798,11 +830,17 @@ class RunBelief:
             upd = update_belief(self.model, self.state, x, y_model)
             self.state = upd.filtered
             return float(upd.log_likelihood)
-        m, P, X, y_mean, S, C = self._predict(x, in_place=True)
-        L = cholesky(torch.from_numpy(S), name="innovation covariance", warn=False).numpy()
-        W = solve_triangular(L, C.T, lower=True, check_finite=False)  # (E, n)
+        m, P, X, y_mean, S, C, grow = self._predict(x, in_place=True)
+        try:
+            L = np.linalg.cholesky(S)
+        except np.linalg.LinAlgError:  # the library's jittered factorization (reports what it added)
+            L = cholesky(torch.from_numpy(S), name="innovation covariance", warn=False).numpy()
+        # L^{-1} once (E×E), then products: a triangular solve with n right-hand sides through
+        # scipy costs more in call overhead and copies than the arithmetic at these sizes
+        Li = np.linalg.inv(L)
+        W = Li @ C.T  # (E, n)
         resid = torch.as_tensor(y_model, dtype=F64).numpy() - y_mean
-        z = solve_triangular(L, resid, lower=True, check_finite=False)
+        z = Li @ resid
         # P ← P - W^T W in place in the buffer (one BLAS call on the strided corner, no n×n
         # temporaries). The result is symmetric to rounding (bitwise with the BLAS here); the small
         # matrices drawn from the state are symmetrized where they are factorized.
@@ -811,6 +849,8 @@ class RunBelief:
         Wt = torch.from_numpy(W)
         cov.addmm_(Wt.T, Wt, alpha=-1.0)
         self.state = Gaussian(torch.from_numpy(m + W.T @ z), cov)
+        if grow is not None:
+            self._commit_kinv(grow)
         self.actions = torch.from_numpy(X)
         return float(-0.5 * (z @ z) - np.log(np.diag(L)).sum() - 0.5 * self.E * math.log(2 * math.pi))
 
@@ -824,7 +864,17 @@ class RunBelief:
 
 
 class BiasedInformationObjective:
-    """I(θ; y' | x) under the offset state, as a function of the action only (batched, differentiable)."""
+    r"""I(θ; y' | x) under the offset state, as a function of the action only (batched, differentiable).
+
+    A candidate's offset sum has, given the history,
+    :math:`\mathrm{Cov}[\theta, s(x)] = \Sigma_{\theta s} K_{ss}^{-1} K_{sx}` and
+    :math:`\mathrm{Cov}[s(x)] = K(x, x) + K_{xs} M K_{sx}`,
+    :math:`M = K_{ss}^{-1}(\Sigma_{ss} - K_{ss})K_{ss}^{-1}`. With :math:`K_{sx} = \sum_c p_c(x)
+    \otimes \Sigma_c` (:math:`p_c(x)` the K scalar kernel values of component c), both are
+    contractions of the candidate's :math:`C K` scalars with matrices built once per step from
+    :math:`M` and :math:`\Sigma_{\theta s} K_{ss}^{-1}`, so the optimizer's inner loop costs
+    O((C K E)^2) per candidate whatever the state's size.
+    """
 
     def __init__(self, run: RunBelief):
         st = run.state
@@ -839,35 +889,41 @@ class BiasedInformationObjective:
         self.actions = run.actions
         C = run.C
         if K:
-            idx = torch.cat([run.comp_index(c) for c in range(C)])  # component-major, then block, then output
-            priors = [run._prior_np(c) for c in range(C)]  # the filter's cached (P_c, P_c^-1, sqrt v_c(X))
-            self.Pinv = [torch.from_numpy(pr[1]) for pr in priors]
-            self.sX = [torch.from_numpy(pr[2]) for pr in priors]
-            self.C_tb = st.cov[0, idx].reshape(C * K, E)  # Cov[θ, b_c(x_k)]
-            self.C_bb = st.cov[idx][:, idx].reshape(C * K, E * C * K * E)  # rows: (c, k); cols: (i, d, l, j)
+            self.sX = [torch.from_numpy(run._prior_np(c)[2]) for c in range(C)]  # sqrt v_c(X)
+            Kinv = run._kinv
+            cov = st.cov.numpy()
+            u = Kinv @ cov[1:, 0]  # K_ss^{-1} Σ_sθ
+            M = Kinv @ (cov[1:, 1:] - run.prior_offset_cov()) @ Kinv
+            M4 = 0.5 * (M + M.T).reshape(K, E, K, E)
+            U = u.reshape(K, E)
+            Sig = run._cov_np
+            self.C_tb = torch.from_numpy(np.concatenate([U @ Sig[c] for c in range(C)]))  # (C K, E)
+            # C_bb[(c, k), i, (d, l), j] = (Σ_c M[k, :, l, :] Σ_d)[i, j]
+            Cbb = np.empty((C, K, E, C, K, E))
+            for c in range(C):
+                left = np.einsum("ij,kjlm->kilm", Sig[c], M4)
+                for d in range(C):
+                    Cbb[c, :, :, d] = left @ Sig[d]
+            self.C_bb = torch.from_numpy(Cbb.reshape(C * K, E * C * K * E))
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E)
         C_tf = m.cross_cov[..., 0, :]  # (..., E)
+        P_bb = sum(comp.var_at(x).clamp_min(0)[..., None, None] * comp.cov for comp in self.comps)  # K(x, x)
         if self.K:
-            a, fresh = [], 0.0
+            a = []
             for c, comp in enumerate(self.comps):
                 p = comp.corr(x.unsqueeze(-2), self.actions)  # (..., K)
-                if comp.scale is None:
-                    vx = 1.0
-                else:
-                    vx = comp.scale.at(x)
-                    p = p * vx.clamp_min(0).sqrt().unsqueeze(-1) * self.sX[c]
-                a.append(p @ self.Pinv[c])
-                fresh = fresh + (vx - (a[c] * p).sum(-1)).clamp_min(0.0)[..., None, None] * comp.cov
+                if comp.scale is not None:
+                    p = p * comp.scale.at(x).clamp_min(0).sqrt().unsqueeze(-1) * self.sX[c]
+                a.append(p)
             a = torch.cat(a, dim=-1)  # (..., C K)
             P_tb = a @ self.C_tb  # (..., E)
             CK = a.shape[-1]
             T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)  # Σ_k a_k C[k, i, l, j]
-            P_bb = (T * a[..., None, :, None]).sum(-2) + fresh
+            P_bb = P_bb + (T * a[..., None, :, None]).sum(-2)
         else:
             P_tb = torch.zeros_like(C_tf)
-            P_bb = sum(comp.var_at(x)[..., None, None] * comp.cov for comp in self.comps)
         K = P_tb.unsqueeze(-1) * (C_tf / self.var_t).unsqueeze(-2)  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
         S = m.cov + self.adjust + P_bb + K + K.transpose(-1, -2)
         C = (C_tf + P_tb).unsqueeze(-1)  # (..., E, 1)

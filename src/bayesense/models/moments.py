@@ -279,7 +279,7 @@ def scalar_belief_moments(gp, mean, var, known, dim: int = 0) -> Moments:
         Pm = beta.T @ np.concatenate([V[:, 1:], (w * hm1)[:, None]], 1)  # (E, n)
         P1 = Pm[:, -1]
         Sf = Pm @ Pm.T + np.outer(P1, mt) + np.outer(mt, P1)
-        trBQ = float((V * (B @ V)).sum())
+        trBQ = float((V * (torch.from_numpy(B) @ torch.from_numpy(V)).numpy()).sum())  # torch's threads (the CLI pins them)
     else:
         logR = (2.0 * c_h + a * np.outer(d, d)) - b * (d2[:, None] + d2[None, :])
         wb = w[:, None] * beta
