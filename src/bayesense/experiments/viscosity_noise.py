@@ -67,7 +67,7 @@ import torch
 
 from ..errors import ConfigError, ModelFileError, ShapeError
 from ..gaussian import Gaussian, cholesky
-from ..models.moments import scalar_belief_moments
+from ..models.moments import scalar_belief_moments, scalar_moments_plan
 
 F64 = torch.float64
 
@@ -635,6 +635,18 @@ class RunBelief:
             self.C = len(self.comps)
             self._cov_np = [comp.cov.numpy() for comp in self.comps]
             self._adjust_np = self._adjust.numpy()
+            self._mplan = scalar_moments_plan(gp, 0)
+            # every component's correlation as one mixture of SE terms: rho (K, C) = exp(-½ d² ⋅ ils2) @ mix
+            ils2, mix = [], []
+            for c, comp in enumerate(self.comps):
+                for w, ls in ((1.0 - comp.long_share, comp.lengthscale), (comp.long_share, comp.long_lengthscale)):
+                    if w > 0:
+                        ils2.append(1.0 / np.asarray(ls, dtype=float) ** 2)
+                        mix.append(np.eye(self.C)[c] * w)
+            self._ils2 = np.array(ils2).T  # (2, Q)
+            self._mix = np.array(mix)  # (Q, C)
+            self._sig_all = np.stack(self._cov_np)  # (C, E, E)
+            self._sv = np.zeros((0, self.C))  # sqrt v_c at the stored actions
             self._kinv = np.zeros((0, 0))  # K_ss^{-1} (regularized): the top-left corner of a capacity buffer
 
     @property
@@ -728,8 +740,8 @@ class RunBelief:
     def _extend(self, x: np.ndarray, in_place: bool = False):
         """``(mean, cov, actions, k, grow)``: the state with the offset block of ``x`` (appended if new), numpy.
 
-        ``grow`` is None when a visited block is reused, else ``(G, F^{-1})`` for the block-inverse
-        step of :math:`K_{ss}^{-1}` (:meth:`_commit_kinv`). With ``in_place`` the covariance is the
+        ``grow`` is None when a visited block is reused, else ``(G, F^{-1}, sqrt v(x))`` for the
+        block-inverse step of :math:`K_{ss}^{-1}` (:meth:`_commit_kinv`). With ``in_place`` the covariance is the
         capacity buffer's corner (see :meth:`_buffer`; the current state's values are untouched);
         otherwise a new array, or the current one when a visited block is reused.
         """
@@ -742,21 +754,18 @@ class RunBelief:
         else:
             P = self.state.cov.numpy()
         X = self.actions.numpy()
-        vx = [1.0 if comp.scale is None else max(comp.scale.at_float(float(x[0]), float(x[1])), 0.0)
-              for comp in self.comps]
-        Kxx = sum(v * S for v, S in zip(vx, self._cov_np, strict=True))
+        vx = np.array([1.0 if comp.scale is None else max(comp.scale.at_float(float(x[0]), float(x[1])), 0.0)
+                       for comp in self.comps])
+        Kxx = np.tensordot(vx, self._sig_all, axes=(0, 0))
         jit = 1e-9 * max(float(np.trace(Kxx)) / E, 1e-12)
         if K:
-            rho = [comp.corr_np(x, X) for comp in self.comps]  # (K,) each
-            k = int(np.argmax(rho[0]))
-            if min(float(r[k]) for r in rho) >= REUSE_RHO:
+            dx = X - x
+            rho = np.exp(-0.5 * ((dx * dx) @ self._ils2)) @ self._mix  # (K, C)
+            k = int(np.argmax(rho[:, 0]))
+            if float(rho[k].min()) >= REUSE_RHO:
                 return m, (P if in_place else P.copy()), X, k, None
-            # K_sx = sum_c k_c(X, x) Σ_c  (K E, E)
-            Ksx = np.zeros((K, E, E))
-            for c, comp in enumerate(self.comps):
-                p = rho[c] if comp.scale is None else rho[c] * math.sqrt(vx[c]) * self._prior_np(c)[2]
-                Ksx += p[:, None, None] * self._cov_np[c]
-            Ksx = Ksx.reshape(K * E, E)
+            # K_sx = sum_c k_c(X, x) Σ_c  (K E, E),  k_c(X, x) = rho_c sqrt(v_c(X) v_c(x))
+            Ksx = np.tensordot(rho * self._sv * np.sqrt(vx), self._sig_all, axes=(1, 0)).reshape(K * E, E)
             # the two (K E)-sized products through torch (zero-copy views, strided corners included):
             # its thread setting is the one the CLI pins; numpy's BLAS would spread these small
             # products over threads, whose hand-off costs more than the product
@@ -775,7 +784,7 @@ class RunBelief:
             V_new = Kxx.copy()
         Freg = F.copy()
         Freg[np.diag_indices(E)] += jit
-        grow = (G, np.linalg.inv(Freg))
+        grow = (G, np.linalg.inv(Freg), np.sqrt(vx))
         if in_place:
             P2 = Bn[:n + E, :n + E]
         else:
@@ -788,7 +797,8 @@ class RunBelief:
 
     def _commit_kinv(self, grow) -> None:
         r"""Block inverse: :math:`K^{-1} \leftarrow [[K^{-1} + G F^{-1} G^\top, -G F^{-1}], [-F^{-1} G^\top, F^{-1}]]`."""
-        G, Fi = grow
+        G, Fi, sv = grow
+        self._sv = np.vstack([self._sv, sv])
         m, E = G.shape[0], Fi.shape[0]
         B = self._kinv_buffer(m + E)
         GF = G @ Fi
@@ -802,7 +812,7 @@ class RunBelief:
     def _predict(self, x: torch.Tensor, in_place: bool = False):
         m, P, X, k, grow = self._extend(x.numpy(), in_place)
         sel = self.block_index(k)
-        mo = scalar_belief_moments(self.gp, float(m[0]), float(P[0, 0]), x)  # f's moments under the θ marginal
+        mo = scalar_belief_moments(self.gp, float(m[0]), float(P[0, 0]), x, plan=self._mplan)  # f's moments under the θ marginal
         C_sf = np.outer(P[:, 0], mo.cross_cov[0].numpy() / P[0, 0])  # (n, E) Cov[state, f] by Gaussian conditioning on θ
         PH = P[:, sel]  # (n, E) Cov[state, offset sum]
         Kbf = C_sf[sel]  # Cov[offset sum, f]

@@ -207,7 +207,7 @@ class PartialMoments:
 SERIES_TERMS_MAX = 40  # beyond this many series terms, scalar_belief_moments takes the dense form
 
 
-def scalar_belief_moments(gp, mean, var, known, dim: int = 0) -> Moments:
+def scalar_belief_moments(gp, mean, var, known, dim: int = 0, plan: ScalarMomentsPlan | None = None) -> Moments:
     r"""Exact moments when one input dim is uncertain, :math:`z_d \sim \mathcal N(\mu, s)`, and the rest known.
 
     The one-step form of :class:`PartialMoments` for a filter update (one belief, one action, no
@@ -235,35 +235,35 @@ def scalar_belief_moments(gp, mean, var, known, dim: int = 0) -> Moments:
     Args:
         gp: the GP. mean, var: the belief of input dim ``dim`` (scalars, ``var`` ≥ 0).
         known: ``(D - 1,)`` the other input dims, in order.
+        plan: :func:`scalar_moments_plan` of ``gp`` and ``dim`` (a filter builds it once; built
+            here when None).
 
     Returns:
         :class:`Moments` with ``cross_cov`` of shape ``(1, E)`` (Cov[z_dim, y]). Computed in numpy
         (float64) for speed: not differentiable; :func:`gp_moments` is.
     """
-    p = gp.params
-    D = p.input_dim
+    if plan is None:
+        plan = scalar_moments_plan(gp, dim)
+    elif plan.params is not gp.params or plan.dim != dim:
+        raise ShapeError("the moments plan was built for another model or input dim")
     known = as_tensor(known, name="known inputs").reshape(-1)
-    if known.shape[0] != D - 1:
-        raise ShapeError(f"known inputs must have D-1={D - 1} values; got {known.shape[0]}")
+    if known.shape[0] != plan.D - 1:
+        raise ShapeError(f"known inputs must have D-1={plan.D - 1} values; got {known.shape[0]}")
     mu = float(as_tensor(mean, name="belief mean").reshape(()))
     s = float(as_tensor(var, name="belief variance").reshape(()))
-    # numpy views of the model (zero-copy): this is a filter's hot path, a few dozen small
-    # operations that cost ~1 µs each in numpy against ~5 µs as torch ops
-    k_idx = [j for j in range(D) if j != dim]
-    Z, beta, B = p.support.detach().numpy(), p.beta.detach().numpy(), p.B.detach().numpy()
-    ls = p.lengthscale.detach().numpy()
-    diff = (Z[:, k_idx] - known.detach().numpy()) / ls[k_idx]
-    L = float(ls[dim]) ** 2
-    d = Z[:, dim] - mu  # (U,)
+    Zk, beta, B, Zd = plan.Zk, plan.beta, plan.B, plan.Zd
+    diff = Zk - known.detach().numpy() / plan.lsk
+    L = plan.L
+    d = Zd - mu  # (U,)
     d2 = d * d
     r = s / L
     c_h = 0.5 * (math.log1p(r) - 0.5 * math.log1p(2.0 * r))  # log of h's constant factor
     # w = q_θ ⊙ k: log w = log α² - log(1 + r)/2 - δ²/(2(s + L)) - |diff|²/2
-    w = np.exp(-0.5 * ((diff * diff).sum(1) + d2 / (s + L)) + (math.log(float(p.signal_var)) - 0.5 * math.log1p(r)))
+    w = np.exp(-0.5 * ((diff * diff).sum(1) + d2 / (s + L)) + (plan.log_sv - 0.5 * math.log1p(r)))
     mt = w @ beta  # (E,)
     a = s / (L * (L + 2.0 * s))
     b = s * s / (2.0 * L * (L + 2.0 * s) * (L + s))
-    E = p.output_dim
+    E = plan.E
     t = a * float(d2.max())
     n_terms, term = 1, 1.0
     while term > 1e-17 and n_terms <= SERIES_TERMS_MAX:  # term = t^(n-1) / n!: the n-th over the first
@@ -279,13 +279,54 @@ def scalar_belief_moments(gp, mean, var, known, dim: int = 0) -> Moments:
         Pm = beta.T @ np.concatenate([V[:, 1:], (w * hm1)[:, None]], 1)  # (E, n)
         P1 = Pm[:, -1]
         Sf = Pm @ Pm.T + np.outer(P1, mt) + np.outer(mt, P1)
-        trBQ = float((V * (torch.from_numpy(B) @ torch.from_numpy(V)).numpy()).sum())  # torch's threads (the CLI pins them)
+        # B V through torch: its thread setting is the one the CLI pins (numpy's BLAS would hand
+        # this small product to threads)
+        trBQ = float((V * (plan.B_t @ torch.from_numpy(V)).numpy()).sum())
     else:
         logR = (2.0 * c_h + a * np.outer(d, d)) - b * (d2[:, None] + d2[None, :])
         wb = w[:, None] * beta
         Sf = wb.T @ (np.expm1(logR) @ wb)
         trBQ = float(w @ ((B * np.exp(logR)) @ w))
-    S = Sf + (float(p.signal_var) - trBQ + float(p.noise_var)) * np.eye(E)
+    S = Sf + (plan.sv - trBQ + plan.nv) * np.eye(E)
     C = (w * d) @ beta * (s / (s + L))  # (E,)
     t_ = torch.from_numpy
-    return Moments(p.mean_const + t_(mt), t_(0.5 * (S + S.T)), t_(C[None, :]))
+    return Moments(plan.mean_const + t_(mt), t_(0.5 * (S + S.T)), t_(C[None, :]))
+
+
+class ScalarMomentsPlan(NamedTuple):
+    """What :func:`scalar_belief_moments` reads from the model, as numpy views (built once)."""
+
+    params: object
+    dim: int
+    D: int
+    E: int
+    Zk: np.ndarray  # (U, D-1) known dims of the support, over their lengthscales
+    Zd: np.ndarray  # (U,) the uncertain dim of the support
+    lsk: np.ndarray  # (D-1,)
+    L: float  # lengthscale² of the uncertain dim
+    beta: np.ndarray
+    B: np.ndarray
+    B_t: torch.Tensor
+    log_sv: float
+    sv: float
+    nv: float
+    mean_const: torch.Tensor
+
+
+def scalar_moments_plan(gp, dim: int = 0) -> ScalarMomentsPlan:
+    """The model's arrays for :func:`scalar_belief_moments` with input ``dim`` uncertain (zero-copy
+    numpy views where possible: this is a filter's hot path, a few dozen small operations that cost
+    ~1 µs each in numpy against ~5 µs as torch ops). Rebuild it if the model's parameters change."""
+    p = gp.params
+    D = p.input_dim
+    if not 0 <= dim < D:
+        raise ShapeError(f"dim must be in 0..{D - 1}; got {dim}")
+    k_idx = [j for j in range(D) if j != dim]
+    Z = p.support.detach().numpy()
+    ls = p.lengthscale.detach().numpy()
+    lsk = np.ascontiguousarray(ls[k_idx])
+    B = p.B.detach()
+    return ScalarMomentsPlan(p, dim, D, p.output_dim, np.ascontiguousarray(Z[:, k_idx] / lsk),
+                             np.ascontiguousarray(Z[:, dim]), lsk, float(ls[dim]) ** 2,
+                             p.beta.detach().numpy(), B.numpy(), B, math.log(float(p.signal_var)),
+                             float(p.signal_var), float(p.noise_var), p.mean_const.detach())
