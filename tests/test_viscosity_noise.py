@@ -21,6 +21,7 @@ import torch
 
 from bayesense.errors import ConfigError, ModelFileError
 from bayesense.experiments.viscosity_noise import (
+    OFFSET_NUGGET,
     BiasedInformationObjective,
     GraspBias,
     NoiseWhitening,
@@ -29,6 +30,7 @@ from bayesense.experiments.viscosity_noise import (
     estimate_discrepancy,
     estimate_grasp_bias,
     estimate_whitening,
+    offset_nugget,
 )
 from bayesense.models import fit_gp
 
@@ -187,9 +189,12 @@ def test_update_is_gaussian_conditioning_and_objective_is_its_mi(biased_gp):
         st, _, ym, S, C = rb.predict_observation(x)
         Ct = C[:1]
         mi = -0.5 * torch.log1p(-(Ct @ torch.linalg.solve(S, Ct.T))[0, 0] / st.cov[0, 0])
-        # the objective uses an explicit inverse of the offsets' correlation matrix (jitter 1e-9, so a
-        # condition number up to ~1e9 for near-repeats): agreement to ~cond * eps
-        assert float(v) == pytest.approx(float(mi), rel=1e-6, abs=1e-12)
+        # the objective inverts K_ss explicitly (condition number < 1e4 here): agreement to ~1e-10.
+        # An exact repeat, (0.6, 0), is the one exception: the filter reuses the visited block while
+        # the objective, continuous in the action, gives every candidate its own nugget, so the two
+        # differ by the nugget's share of the offsets' variance (OFFSET_NUGGET = 1e-6)
+        repeat = bool((x == torch.tensor(HISTORY[0], dtype=F64)).all())
+        assert float(v) == pytest.approx(float(mi), rel=10 * OFFSET_NUGGET if repeat else 1e-8, abs=1e-12)
     # differentiable in the action
     x = xs[:1].clone().requires_grad_(True)
     obj(x).sum().backward()
@@ -207,9 +212,9 @@ def test_update_is_gaussian_conditioning_and_objective_is_its_mi(biased_gp):
 def test_offset_sum_state_equals_the_batch_gaussian_with_theta_known(biased_gp):
     """With θ known (prior variance 1e-12) the model is linear-Gaussian: the observations are jointly
     N(f(θ, X), blockdiag(GP variance I + white noise) + [K(x_i, x_j)]), K the sum of the components'
-    kernels. The filter's sequential log-likelihoods (each new action's offset sum regressed on the
-    stored sums) must add up to that batch density, and its next-observation moments must equal the
-    batch conditional (exact up to the 1e-9 jitter and θ's 1e-12 variance)."""
+    kernels plus the sum's nugget. The filter's sequential log-likelihoods (each new action's offset
+    sum regressed on the stored sums) must add up to that batch density, and its next-observation
+    moments must equal the batch conditional (exact up to θ's 1e-12 variance)."""
     gp = biased_gp
     bias = RunBelief(gp, (1.2, 1e-12)).bias
     comps = bias.components
@@ -224,6 +229,11 @@ def test_offset_sum_state_equals_the_batch_gaussian_with_theta_known(biased_gp):
     Kb = torch.zeros(T * E, T * E, dtype=F64)
     for comp in comps:
         Kb += torch.kron(comp.kernel(acts, acts), comp.cov)
+    # the sum's nugget: independent per distinct action, shared by repeats of one
+    nug = torch.tensor([offset_nugget(float(Kb[t * E:(t + 1) * E, t * E:(t + 1) * E].diagonal().mean()))
+                        for t in range(T)], dtype=F64)
+    same = (acts[:, None, :] == acts[None, :, :]).all(-1).to(F64)
+    Kb += torch.kron(same * nug.sqrt()[:, None] * nug.sqrt()[None, :], torch.eye(E, dtype=F64))
     Sig = Kb + torch.block_diag(*[torch.diag(latent[t]) + bias.white_cov for t in range(T)])
     gen = torch.Generator().manual_seed(4)
     y = fm.reshape(-1) + torch.linalg.cholesky(Sig) @ torch.randn(T * E, generator=gen, dtype=F64)

@@ -591,6 +591,14 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
 # ------------------------------------------------------------------------------------------------
 # the run's belief over [θ, offsets at x_1, ..., offsets at x_K] and its updates
 # ------------------------------------------------------------------------------------------------
+OFFSET_NUGGET = 1e-6  # the offset sum's nugget, relative to its mean variance at the action
+
+
+def offset_nugget(mean_var: float) -> float:
+    """The nugget's variance at an action whose offsets have mean variance ``mean_var``."""
+    return OFFSET_NUGGET * max(mean_var, 1e-12)
+
+
 REUSE_RHO = 0.999  # an action this correlated with a visited one reuses that action's offsets
 
 
@@ -611,8 +619,12 @@ class RunBelief:
     stored: appending it keeps every moment exact. Holding the sum, not each component, halves the
     state against one block per component (≤ 221 instead of ≤ 441 values for 20 steps of the
     viscosity model), which is what the update's cost scales with (its downdate is quadratic in it).
-    :math:`K_{ss}^{-1}` over the stored actions (with a relative jitter of 1e-9 on each block) is
-    kept up to date by a block-inverse step per new action.
+    The Cholesky factor of :math:`K_{ss}` over the stored actions grows by a block row per new
+    action. The sum carries a nugget, an independent offset per distinct action of variance
+    :func:`offset_nugget` (1e-6 of the offsets' mean variance there): it is part of the model, so
+    the moments stay exact, and it bounds the condition number of :math:`K_{ss}` when the optimizer
+    returns to near a visited action (without it, :math:`K_{ss}` reached a condition number of
+    1e11 in 16 steps of a run).
 
     Args:
         gp: the sensor model (its meta says whether to whiten and which noise model to use).
@@ -647,7 +659,8 @@ class RunBelief:
             self._mix = np.array(mix)  # (Q, C)
             self._sig_all = np.stack(self._cov_np)  # (C, E, E)
             self._sv = np.zeros((0, self.C))  # sqrt v_c at the stored actions
-            self._kinv = np.zeros((0, 0))  # K_ss^{-1} (regularized): the top-left corner of a capacity buffer
+            self._nug = np.zeros(0)  # the nugget's variance at the stored actions
+            self._chol = np.zeros((0, 0))  # lower Cholesky factor of K_ss, grown a block row per new action
 
     @property
     def theta(self) -> Gaussian:
@@ -696,12 +709,13 @@ class RunBelief:
         return torch.from_numpy(self._prior_np(c)[0])
 
     def prior_offset_cov(self) -> np.ndarray:
-        r"""``K_ss`` ``(K E, K E)``: the prior covariance of the stored offset sums (no jitter)."""
+        r"""``K_ss`` ``(K E, K E)``: the prior covariance of the stored offset sums (with the nugget)."""
         K, E = self.num_blocks, self.E
         out = np.zeros((K * E, K * E))
         for c in range(self.C):
             Pc = self._prior_np(c)[0] - 1e-9 * np.eye(K)
             out += np.kron(Pc, self._cov_np[c])
+        out[np.diag_indices(K * E)] += np.repeat(self._nug, E)
         return out
 
     def _buffer(self, size: int) -> torch.Tensor:
@@ -725,23 +739,11 @@ class RunBelief:
         self._buf = B2
         return B2
 
-    def _kinv_buffer(self, size: int) -> np.ndarray:
-        """The capacity buffer of :math:`K_{ss}^{-1}` (its ``K E`` corner is the current one)."""
-        B = self.__dict__.get("_kbuf")
-        m = self._kinv.shape[0]
-        if B is not None and B.shape[0] >= size and (m == 0 or np.shares_memory(B, self._kinv)):
-            return B
-        cap = max(size, 64, 2 * (0 if B is None else B.shape[0]))
-        B2 = np.empty((cap, cap))
-        B2[:m, :m] = self._kinv
-        self._kbuf = B2
-        return B2
-
     def _extend(self, x: np.ndarray, in_place: bool = False):
         """``(mean, cov, actions, k, grow)``: the state with the offset block of ``x`` (appended if new), numpy.
 
-        ``grow`` is None when a visited block is reused, else ``(G, F^{-1}, sqrt v(x))`` for the
-        block-inverse step of :math:`K_{ss}^{-1}` (:meth:`_commit_kinv`). With ``in_place`` the covariance is the
+        ``grow`` is None when a visited block is reused, else ``(W, chol F, sqrt v(x), nugget)``,
+        the new block row of :math:`K_{ss}`'s Cholesky factor (:meth:`_commit_chol`). With ``in_place`` the covariance is the
         capacity buffer's corner (see :meth:`_buffer`; the current state's values are untouched);
         otherwise a new array, or the current one when a visited block is reused.
         """
@@ -757,7 +759,8 @@ class RunBelief:
         vx = np.array([1.0 if comp.scale is None else max(comp.scale.at_float(float(x[0]), float(x[1])), 0.0)
                        for comp in self.comps])
         Kxx = np.tensordot(vx, self._sig_all, axes=(0, 0))
-        jit = 1e-9 * max(float(np.trace(Kxx)) / E, 1e-12)
+        nug = offset_nugget(float(np.trace(Kxx)) / E)
+        Kxx[np.diag_indices(E)] += nug  # the nugget: its own, white across actions
         if K:
             dx = X - x
             rho = np.exp(-0.5 * ((dx * dx) @ self._ils2)) @ self._mix  # (K, C)
@@ -770,21 +773,26 @@ class RunBelief:
             # its thread setting is the one the CLI pins; numpy's BLAS would spread these small
             # products over threads, whose hand-off costs more than the product
             t = torch.from_numpy
-            G = (t(self._kinv) @ t(Ksx)).numpy()  # (K E, E): s_new = G^T s + e
-            F = Kxx - Ksx.T @ G
+            Lt = t(self._chol)
+            W = torch.linalg.solve_triangular(Lt, t(Ksx), upper=False)  # L^{-1} K_sx
+            G = torch.linalg.solve_triangular(Lt.T, W, upper=True).numpy()  # (K E, E): s_new = G^T s + e
+            W = W.numpy()
+            F = Kxx - W.T @ W  # the new action's part not explained by the stored sums
             F = 0.5 * (F + F.T)
             m_new = G.T @ m[1:]
             C_new = (t(P[:, 1:]) @ t(G)).numpy()  # (n, E) Cov[state, s_new]
             V_new = G.T @ C_new[1:] + F
         else:
-            G = np.zeros((0, E))
+            W = np.zeros((0, E))
             F = Kxx
             m_new = np.zeros(E)
             C_new = np.zeros((n, E))
             V_new = Kxx.copy()
-        Freg = F.copy()
-        Freg[np.diag_indices(E)] += jit
-        grow = (G, np.linalg.inv(Freg), np.sqrt(vx))
+        try:
+            LF = np.linalg.cholesky(F)
+        except np.linalg.LinAlgError:  # F ≥ nugget in exact arithmetic; rounding only
+            LF = cholesky(torch.from_numpy(F), name="offset conditional covariance", warn=False).numpy()
+        grow = (W, LF, np.sqrt(vx), nug)
         if in_place:
             P2 = Bn[:n + E, :n + E]
         else:
@@ -795,19 +803,17 @@ class RunBelief:
         P2[n:, n:] = 0.5 * (V_new + V_new.T)
         return np.concatenate([m, m_new]), P2, np.concatenate([X, x.reshape(1, 2)]), K, grow
 
-    def _commit_kinv(self, grow) -> None:
-        r"""Block inverse: :math:`K^{-1} \leftarrow [[K^{-1} + G F^{-1} G^\top, -G F^{-1}], [-F^{-1} G^\top, F^{-1}]]`."""
-        G, Fi, sv = grow
+    def _commit_chol(self, grow) -> None:
+        """Append the new action's block row ``[W^T, chol F]`` to the Cholesky factor of ``K_ss``."""
+        W, LF, sv, nug = grow
+        m, E = W.shape[0], LF.shape[0]
+        L = np.zeros((m + E, m + E))
+        L[:m, :m] = self._chol
+        L[m:, :m] = W.T
+        L[m:, m:] = LF
+        self._chol = L
         self._sv = np.vstack([self._sv, sv])
-        m, E = G.shape[0], Fi.shape[0]
-        B = self._kinv_buffer(m + E)
-        GF = G @ Fi
-        if m:
-            torch.from_numpy(B[:m, :m]).addmm_(torch.from_numpy(GF), torch.from_numpy(G.T))
-        B[:m, m:m + E] = -GF
-        B[m:m + E, :m] = -GF.T
-        B[m:m + E, m:m + E] = Fi
-        self._kinv = B[:m + E, :m + E]
+        self._nug = np.append(self._nug, nug)
 
     def _predict(self, x: torch.Tensor, in_place: bool = False):
         m, P, X, k, grow = self._extend(x.numpy(), in_place)
@@ -860,7 +866,7 @@ class RunBelief:
         cov.addmm_(Wt.T, Wt, alpha=-1.0)
         self.state = Gaussian(torch.from_numpy(m + W.T @ z), cov)
         if grow is not None:
-            self._commit_kinv(grow)
+            self._commit_chol(grow)
         self.actions = torch.from_numpy(X)
         return float(-0.5 * (z @ z) - np.log(np.diag(L)).sum() - 0.5 * self.E * math.log(2 * math.pi))
 
@@ -900,7 +906,11 @@ class BiasedInformationObjective:
         C = run.C
         if K:
             self.sX = [torch.from_numpy(run._prior_np(c)[2]) for c in range(C)]  # sqrt v_c(X)
-            Kinv = run._kinv
+            from scipy.linalg import solve_triangular
+
+            Lk = run._chol
+            Li = solve_triangular(Lk, np.eye(Lk.shape[0]), lower=True, check_finite=False)
+            Kinv = Li.T @ Li
             cov = st.cov.numpy()
             u = Kinv @ cov[1:, 0]  # K_ss^{-1} Σ_sθ
             M = Kinv @ (cov[1:, 1:] - run.prior_offset_cov()) @ Kinv
@@ -920,6 +930,8 @@ class BiasedInformationObjective:
         m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E)
         C_tf = m.cross_cov[..., 0, :]  # (..., E)
         P_bb = sum(comp.var_at(x).clamp_min(0)[..., None, None] * comp.cov for comp in self.comps)  # K(x, x)
+        nug = OFFSET_NUGGET * P_bb.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)  # the new action's nugget
+        P_bb = P_bb + nug[..., None, None] * torch.eye(self.E, dtype=F64)
         if self.K:
             a = []
             for c, comp in enumerate(self.comps):
