@@ -64,6 +64,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.linalg import solve_triangular
 
 from ..errors import ConfigError, ModelFileError, ShapeError
 from ..gaussian import Gaussian, cholesky
@@ -675,46 +676,18 @@ class RunBelief:
         """State indices of the offset sum at the ``k``-th stored action."""
         return slice(1 + k * self.E, 1 + (k + 1) * self.E)
 
-    def _prior_np(self, c: int):
-        """``(P_c, P_c^{-1}, sqrt v_c(X))`` over the stored actions, numpy (cached per actions array).
-
-        ``P_c`` is component ``c``'s scalar prior kernel :math:`k_c` over the stored actions (with
-        1e-9 jitter); its inverse is not used by the filter, which regresses on the sums.
-        """
-        cache = self.__dict__.setdefault("_prior_cache", {})
-        hit = cache.get(c)
-        if hit is not None and hit[0] is self.actions:
-            return hit[1:]
-        comp = self.comps[c]
+    def prior_kernel(self, c: int) -> np.ndarray:
+        """``(K, K)`` component ``c``'s scalar prior kernel :math:`k_c` over the stored actions."""
         X = self.actions.numpy()
-        K = X.shape[0]
-        Pc = comp.corr_np(X[:, None, :], X[None, :, :])
-        if comp.scale is None:
-            sv = np.ones(K)
-        else:
-            # the scale at the stored actions: reuse the previous actions' values when they are a prefix
-            old = None if hit is None else hit[0].numpy()
-            j = 0
-            if old is not None and old.shape[0] <= K and np.array_equal(old, X[:old.shape[0]]):
-                j = old.shape[0]
-            new = [comp.scale.at_float(float(f), float(a)) for f, a in X[j:]]
-            sv = np.concatenate([hit[3][:j] if j else np.zeros(0), np.sqrt(np.maximum(new, 0.0))])
-            Pc *= np.outer(sv, sv)
-        Pc[np.diag_indices(K)] += 1e-9
-        cache[c] = (self.actions, Pc, np.linalg.inv(Pc), sv)
-        return cache[c][1:]
-
-    def P(self, c: int) -> torch.Tensor:
-        """Prior kernel matrix of component ``c`` over the stored actions (with 1e-9 jitter)."""
-        return torch.from_numpy(self._prior_np(c)[0])
+        sv = self._sv[:, c]
+        return self.comps[c].corr_np(X[:, None, :], X[None, :, :]) * np.outer(sv, sv)
 
     def prior_offset_cov(self) -> np.ndarray:
         r"""``K_ss`` ``(K E, K E)``: the prior covariance of the stored offset sums (with the nugget)."""
         K, E = self.num_blocks, self.E
         out = np.zeros((K * E, K * E))
         for c in range(self.C):
-            Pc = self._prior_np(c)[0] - 1e-9 * np.eye(K)
-            out += np.kron(Pc, self._cov_np[c])
+            out += np.kron(self.prior_kernel(c), self._cov_np[c])
         out[np.diag_indices(K * E)] += np.repeat(self._nug, E)
         return out
 
@@ -743,8 +716,8 @@ class RunBelief:
         """``(mean, cov, actions, k, grow)``: the state with the offset block of ``x`` (appended if new), numpy.
 
         ``grow`` is None when a visited block is reused, else ``(W, chol F, sqrt v(x), nugget)``,
-        the new block row of :math:`K_{ss}`'s Cholesky factor (:meth:`_commit_chol`). With ``in_place`` the covariance is the
-        capacity buffer's corner (see :meth:`_buffer`; the current state's values are untouched);
+        the new block row of :math:`K_{ss}`'s Cholesky factor (:meth:`_commit_chol`). With
+        ``in_place`` the covariance is the capacity buffer's corner (see :meth:`_buffer`; the current state's values are untouched);
         otherwise a new array, or the current one when a visited block is reused.
         """
         K, E = self.num_blocks, self.E
@@ -905,9 +878,7 @@ class BiasedInformationObjective:
         self.actions = run.actions
         C = run.C
         if K:
-            self.sX = [torch.from_numpy(run._prior_np(c)[2]) for c in range(C)]  # sqrt v_c(X)
-            from scipy.linalg import solve_triangular
-
+            self.sX = [torch.from_numpy(run._sv[:, c].copy()) for c in range(C)]  # sqrt v_c(X)
             Lk = run._chol
             Li = solve_triangular(Lk, np.eye(Lk.shape[0]), lower=True, check_finite=False)
             Kinv = Li.T @ Li
