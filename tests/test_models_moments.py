@@ -21,6 +21,7 @@ import torch
 
 from bayesense.errors import NonFiniteError, NotPSDError, ShapeError
 from bayesense.models import GP, GPHyper, Moments, build_params, predict
+from bayesense.models import moments as M
 
 F64 = torch.float64
 EPS = torch.finfo(F64).eps
@@ -216,9 +217,13 @@ def _ix(a, b):
     return (torch.tensor(a)[:, None], torch.tensor(b)[None, :])
 
 
-@pytest.mark.parametrize("u_idx", [[0], [0, 2], [3, 1]])
+@pytest.mark.parametrize(("u_idx", "eig"), [([0], False), ([0], True), ([0, 2], True), ([3, 1], True)])
 @pytest.mark.parametrize("kind", ["exact", "vfe", "fitc"])
-def test_partial_moments_equal_full_moments_with_a_known_block(kind, u_idx):
+def test_partial_moments_equal_full_moments_with_a_known_block(kind, u_idx, eig, monkeypatch):
+    """One uncertain dim factors Q_u by the closed-form series; with ``eig`` (forced for one dim,
+    always for several, and for beliefs wide against the lengthscale) by its eigendecomposition."""
+    if eig and len(u_idx) == 1:
+        monkeypatch.setattr(M, "SERIES_TERMS_MAX", 0)
     D, E = 4, 3
     gp = random_gp(D, E, kind, True, seed=13)
     g = torch.Generator().manual_seed(14)

@@ -64,7 +64,6 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy.linalg import solve_triangular
 
 from ..errors import ConfigError, ModelFileError, ShapeError
 from ..gaussian import Gaussian, cholesky
@@ -593,11 +592,12 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
 # the run's belief over [θ, offsets at x_1, ..., offsets at x_K] and its updates
 # ------------------------------------------------------------------------------------------------
 OFFSET_NUGGET = 1e-6  # the offset sum's nugget, relative to its mean variance at the action
+NUGGET_FLOOR = 1e-15  # ... plus this (absolute), so that K_ss stays definite where every v_c(x) is 0
 
 
 def offset_nugget(mean_var: float) -> float:
     """The nugget's variance at an action whose offsets have mean variance ``mean_var``."""
-    return OFFSET_NUGGET * max(mean_var, 1e-12)
+    return OFFSET_NUGGET * mean_var + NUGGET_FLOOR
 
 
 REUSE_RHO = 0.999  # an action this correlated with a visited one reuses that action's offsets
@@ -876,39 +876,46 @@ class BiasedInformationObjective:
         self.K = K = run.num_blocks
         self.adjust = run._adjust
         self.actions = run.actions
+        eye = torch.eye(E, dtype=F64)
+        self.cov_nug = [comp.cov + OFFSET_NUGGET * comp.cov.diagonal().mean() * eye for comp in self.comps]
+        self.floor = NUGGET_FLOOR * eye
         C = run.C
         if K:
             self.sX = [torch.from_numpy(run._sv[:, c].copy()) for c in range(C)]  # sqrt v_c(X)
-            Lk = run._chol
-            Li = solve_triangular(Lk, np.eye(Lk.shape[0]), lower=True, check_finite=False)
+            # all in torch, whose thread setting the CLI pins: numpy's threaded BLAS stalled now and
+            # then on these 220×220 products (up to 30 ms against a 0.3 ms median)
+            cov = st.cov
+            Lk = torch.from_numpy(run._chol)
+            Li = torch.linalg.solve_triangular(Lk, torch.eye(Lk.shape[0], dtype=F64), upper=False)
             Kinv = Li.T @ Li
-            cov = st.cov.numpy()
             u = Kinv @ cov[1:, 0]  # K_ss^{-1} Σ_sθ
-            M = Kinv @ (cov[1:, 1:] - run.prior_offset_cov()) @ Kinv
-            M4 = 0.5 * (M + M.T).reshape(K, E, K, E)
+            M = Kinv @ (cov[1:, 1:] - torch.from_numpy(run.prior_offset_cov())) @ Kinv
+            M4 = 0.5 * (M + M.T)
             U = u.reshape(K, E)
-            Sig = run._cov_np
-            self.C_tb = torch.from_numpy(np.concatenate([U @ Sig[c] for c in range(C)]))  # (C K, E)
+            Sig = [comp.cov for comp in self.comps]
+            self.C_tb = torch.cat([U @ Sig[c] for c in range(C)])  # (C K, E)
             # C_bb[(c, k), i, (d, l), j] = (Σ_c M[k, :, l, :] Σ_d)[i, j]
-            Cbb = np.empty((C, K, E, C, K, E))
+            Cbb = torch.empty(C, K, E, C, K, E, dtype=F64)
             for c in range(C):
-                left = np.einsum("ij,kjlm->kilm", Sig[c], M4)
+                left = (Sig[c] @ M4.reshape(K, E, K * E)).reshape(K * E * K, E)  # Σ_j Σ_c[i, j] M[k, j, l, m]
                 for d in range(C):
-                    Cbb[c, :, :, d] = left @ Sig[d]
-            self.C_bb = torch.from_numpy(Cbb.reshape(C * K, E * C * K * E))
+                    Cbb[c, :, :, d] = (left @ Sig[d]).reshape(K, E, K, E)
+            self.C_bb = Cbb.reshape(C * K, E * C * K * E)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E)
         C_tf = m.cross_cov[..., 0, :]  # (..., E)
-        P_bb = sum(comp.var_at(x).clamp_min(0)[..., None, None] * comp.cov for comp in self.comps)  # K(x, x)
-        nug = OFFSET_NUGGET * P_bb.diagonal(dim1=-2, dim2=-1).mean(-1).clamp_min(1e-12)  # the new action's nugget
-        P_bb = P_bb + nug[..., None, None] * torch.eye(self.E, dtype=F64)
+        # K(x, x) + the new action's nugget, OFFSET_NUGGET tr K(x, x) / E + NUGGET_FLOOR, folded into
+        # the components' matrices (one product per component); each scale field looked up once
+        vx = [None if comp.scale is None else comp.scale.at(x).clamp_min(0) for comp in self.comps]
+        P_bb = self.floor + sum(cn if v is None else v[..., None, None] * cn
+                                for v, cn in zip(vx, self.cov_nug, strict=True))
         if self.K:
             a = []
             for c, comp in enumerate(self.comps):
                 p = comp.corr(x.unsqueeze(-2), self.actions)  # (..., K)
-                if comp.scale is not None:
-                    p = p * comp.scale.at(x).clamp_min(0).sqrt().unsqueeze(-1) * self.sX[c]
+                if vx[c] is not None:
+                    p = p * vx[c].sqrt().unsqueeze(-1) * self.sX[c]
                 a.append(p)
             a = torch.cat(a, dim=-1)  # (..., C K)
             P_tb = a @ self.C_tb  # (..., E)

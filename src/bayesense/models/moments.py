@@ -177,9 +177,14 @@ class PartialMoments:
         # Q_u = E[k_u(z) k_u(z)^T] over the belief is a Gram matrix (PSD); over a few uncertain dims
         # it is numerically low-rank. Keeping the eigenpairs above 1e-14 of the largest gives
         # beta^T diag(k) Q_u diag(k) beta through an (U x r) factor: exact to rounding, r << U.
-        w, V = torch.linalg.eigh(0.5 * (self.Q_u + self.Q_u.T))
-        keep = w > 1e-14 * w.max().clamp_min(1e-300)
-        self.FQ_u = (V[:, keep] * w[keep].sqrt()).T.contiguous()  # (r, U)
+        # With one uncertain dim the factor is the closed-form rank-one series of
+        # :func:`scalar_belief_moments` (no U×U eigendecomposition: 4 ms of a 40 ms action search).
+        self.FQ_u = _series_factor(Zu[:, 0] - mean_u[0], float(cov_u[0, 0]), float(ls2u[0]),
+                                   p.signal_var) if Du == 1 else None
+        if self.FQ_u is None:
+            w, V = torch.linalg.eigh(0.5 * (self.Q_u + self.Q_u.T))
+            keep = w > 1e-14 * w.max().clamp_min(1e-300)
+            self.FQ_u = (V[:, keep] * w[keep].sqrt()).T.contiguous()  # (r, U)
         # cross-covariance for the uncertain block: Sigma_u (Sigma_u+Lam_u)^-1 W^T (q ⊙ beta)
         self.Cproj = cov_u @ torch.cholesky_solve(W.T, L1)  # (Du, U)
 
@@ -205,6 +210,33 @@ class PartialMoments:
 
 
 SERIES_TERMS_MAX = 40  # beyond this many series terms, scalar_belief_moments takes the dense form
+
+
+def _series_factor(d: torch.Tensor, s: float, L: float, signal_var) -> torch.Tensor | None:
+    r"""``(n, U)`` factor F with :math:`F^\top F = Q_u` for one uncertain dim (belief variance ``s``,
+    lengthscale² ``L``, ``d`` = support − mean): the series of :func:`scalar_belief_moments`,
+    :math:`Q_{u,ij} = q_i q_j h_i h_j e^{a d_i d_j}` with :math:`e^{a d_i d_j} = \sum_n (a d_i d_j)^n/n!`,
+    cut where the next term is below 1e-17 of the first. None when more than
+    :data:`SERIES_TERMS_MAX` terms would be needed (a belief wide against the lengthscale)."""
+    r = s / L
+    a = s / (L * (L + 2.0 * s))
+    b = s * s / (2.0 * L * (L + 2.0 * s) * (L + s))
+    c_h = 0.5 * (math.log1p(r) - 0.5 * math.log1p(2.0 * r))
+    d2 = d * d
+    t = a * float(d2.max())
+    n_terms, term = 1, 1.0
+    while term > 1e-17 and n_terms <= SERIES_TERMS_MAX:
+        n_terms += 1
+        term *= t / n_terms
+    if n_terms > SERIES_TERMS_MAX:
+        return None
+    # q h = α² (1 + r)^{-1/2} exp(-d²/(2(s + L))) exp(c_h - b d²)
+    qh = signal_var * torch.exp(-0.5 * d2 / (s + L) - 0.5 * math.log1p(r) + c_h - b * d2)
+    x = math.sqrt(a) * d
+    rows = [qh]
+    for n in range(1, n_terms):
+        rows.append(rows[-1] * x * (1.0 / math.sqrt(n)))
+    return torch.stack(rows)
 
 
 def scalar_belief_moments(gp, mean, var, known, dim: int = 0, plan: ScalarMomentsPlan | None = None) -> Moments:
