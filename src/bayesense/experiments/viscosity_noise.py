@@ -589,7 +589,7 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
 
 
 # ------------------------------------------------------------------------------------------------
-# the run's belief over [θ, offsets at x_1, ..., offsets at x_K] and its updates
+# the run's belief over [θ, offset sums at x_1, ..., x_K] and its updates
 # ------------------------------------------------------------------------------------------------
 OFFSET_NUGGET = 1e-6  # the offset sum's nugget, relative to its mean variance at the action
 NUGGET_FLOOR = 1e-15  # ... plus this (absolute), so that K_ss stays definite where every v_c(x) is 0
