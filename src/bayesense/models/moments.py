@@ -174,11 +174,12 @@ class PartialMoments:
         cross_u = torch.exp(-0.25 * sq_dist(Zu, Zu, p.lengthscale[self.u_idx]))
         self.Q_u = p.signal_var**2 * cross_u * torch.exp(-0.5 * logdet2 - 0.5 * zpz)  # (U, U)
         self.BQ_u = p.B * self.Q_u  # (U, U)
-        # Q_u = E[k_u(z) k_u(z)^T] over the belief is a Gram matrix (PSD); over a few uncertain dims
-        # it is numerically low-rank. Keeping the eigenpairs above 1e-14 of the largest gives
-        # beta^T diag(k) Q_u diag(k) beta through an (U x r) factor: exact to rounding, r << U.
-        # With one uncertain dim the factor is the closed-form rank-one series of
-        # :func:`scalar_belief_moments` (no U×U eigendecomposition: 4 ms of a 40 ms action search).
+        # Q_u = E[k_u(z) k_u(z)^T] over the belief is a Gram matrix (PSD) and numerically low-rank
+        # over a few uncertain dims, so beta^T diag(k) Q_u diag(k) beta goes through an (r x U)
+        # factor F, F^T F = Q_u, r << U. With one uncertain dim F is the closed-form rank-one series
+        # of scalar_belief_moments (no U×U eigendecomposition: it was 4 ms of a 40 ms action search;
+        # F is then a function of the belief's values, not differentiable in them). Otherwise, and
+        # for a belief wide against the lengthscale, the eigenpairs above 1e-14 of the largest.
         self.FQ_u = _series_factor(Zu[:, 0] - mean_u[0], float(cov_u[0, 0]), float(ls2u[0]),
                                    p.signal_var) if Du == 1 else None
         if self.FQ_u is None:
