@@ -253,6 +253,32 @@ def test_offset_sum_state_equals_the_batch_gaussian_with_theta_known(biased_gp):
     torch.testing.assert_close(S, S_ref, rtol=0, atol=1e-7)
 
 
+def test_near_repeated_actions_keep_the_offset_algebra_accurate(biased_gp):
+    """30 actions 0.01 Hz apart (correlation 0.995 to the previous one: a new block each, as an
+    optimizer creeping along a ridge makes them) drive K_ss's condition number up; its Cholesky
+    factor must still reproduce K_ss, and the objective must still equal the filter's MI (an
+    inverse updated block by block lost every digit in such a run)."""
+    gp = biased_gp
+    rb = RunBelief(gp, (1.5, 0.6))
+    gen = torch.Generator().manual_seed(21)
+    for t in range(30):
+        x = torch.tensor([0.6 + 0.01 * t, 5.0], dtype=F64)
+        _, _, ym, S, _ = rb.predict_observation(x)
+        rb.update(x, ym + torch.linalg.cholesky(S) @ torch.randn(3, generator=gen, dtype=F64))
+    assert rb.num_blocks == 30
+    Kss = rb.prior_offset_cov()
+    ev = np.linalg.eigvalsh(Kss)
+    assert ev.max() / ev.min() > 1e5, ev.max() / ev.min()  # the regime the test is about
+    # a backward-stable Cholesky reproduces its matrix to ~n eps |K|
+    assert np.abs(rb._chol @ rb._chol.T - Kss).max() <= 1e-12 * np.abs(Kss).max()
+    obj = rb.objective()
+    for x in torch.tensor([[0.7, 6.0], [1.0, -10.0], [0.35, 20.0]], dtype=F64):
+        st, _, ym, S, C = rb.predict_observation(x)
+        Ct = C[:1]
+        mi = -0.5 * torch.log1p(-(Ct @ torch.linalg.solve(S, Ct.T))[0, 0] / st.cov[0, 0])
+        assert float(obj(x[None])[0]) == pytest.approx(float(mi), rel=1e-6, abs=1e-12)
+
+
 def test_repeating_an_action_has_diminishing_information(biased_gp):
     """With a persistent offset, the second look at the same action is worth less than a fresh one."""
     gp = biased_gp
