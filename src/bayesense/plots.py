@@ -35,9 +35,13 @@ def viscosity_gp_slices(gp, path: Path, n: int = 81) -> str:
     """Fig. 2: GP mean over the action grid at the 1.5 Hz and 1.8 Hz output bins, water vs glycerine."""
     import torch
 
+    from .experiments.viscosity_noise import whitening_of
     from .features.tactile import FEATURE_FREQS_HZ
 
     plt = _plt()
+    w = whitening_of(gp)
+    tr = gp.meta.get("observation_transform") or {}
+    unit = f"ln(normalized power + {tr['floor']:g})" if tr.get("name") == "log_floor" else "normalized power"
     lo, hi = gp.meta.get("box_lower", [0.3, -25]), gp.meta.get("box_upper", [1.1, 25])
     f = np.linspace(lo[0], hi[0], n)
     a = np.linspace(lo[1], hi[1], n)
@@ -48,14 +52,8 @@ def viscosity_gp_slices(gp, path: Path, n: int = 81) -> str:
         Z = torch.as_tensor(np.column_stack([np.full(F.size, th), F.ravel(), A.ravel()]), dtype=torch.float64)
         m, _ = gp.predict(Z)
         m = m.numpy()
-        from .experiments.viscosity_noise import whitening_of
-
-        w = whitening_of(gp)
         if w is not None:  # back to feature units (log band power) at each action
             m = w.invert(m, Z[:, 1:].numpy())
-        tr = gp.meta.get("observation_transform") or {}
-        unit = (f"ln(normalized power + {tr['floor']:g})" if tr.get("name") == "log_floor"
-                else "normalized power")
         for i, b in enumerate(bins):
             ax = axes[i, j]
             im = ax.pcolormesh(F, A, m[:, b].reshape(F.shape), shading="auto", cmap="jet")

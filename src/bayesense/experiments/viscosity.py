@@ -32,7 +32,13 @@ from ..features.tactile import FEATURE_LOG_FLOOR
 from ..filters import ExactMoments, GPConditional, StateSpaceModel, update
 from ..gaussian import Gaussian
 from ..models import GP, GPHyper, fit_gp, grid_inducing, load, save
-from .viscosity_noise import RunBelief
+from .viscosity_noise import (
+    NoiseWhitening,
+    RunBelief,
+    estimate_discrepancy,
+    estimate_grasp_bias,
+    estimate_whitening,
+)
 
 EXPERIMENT = "viscosity"
 BOX = ActionBox((0.3, -25.0), (1.1, 25.0), names=("frequency", "angle"), units=("Hz", "deg"))
@@ -157,7 +163,6 @@ def train_sensor_model(
         groups = d.grasp_id
         source = "simulated rig"
     from ..features.tactile import stabilize_features
-    from .viscosity_noise import estimate_grasp_bias, estimate_whitening
 
     X = torch.as_tensor(np.column_stack([theta, actions]), dtype=torch.float64)
     BOX.validate(X[:, 1:], name="training action")
@@ -227,10 +232,11 @@ def train_sensor_model(
 def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, folds: str = "all"):
     """Leave-one-liquid-out residuals → the model-discrepancy offset.
 
-    Each training level (``folds="all"``; ``"interior"``: only the inner ones) is predicted by the model conditioned on the other levels only, with the
-    fitted hyperparameters and pseudo-inputs (:func:`bayesense.models.gp.build_params`); the
-    residuals go to :func:`.viscosity_noise.estimate_discrepancy`, one stratum per left-out
-    liquid. None with fewer than 3 levels.
+    Each training level (``folds="all"``; ``"interior"``: only the inner ones) is predicted by the
+    model conditioned on the other levels only, with the fitted hyperparameters and pseudo-inputs
+    (:func:`bayesense.models.gp.build_params`); the residuals go to
+    :func:`.viscosity_noise.estimate_discrepancy`, one stratum per left-out liquid. None with fewer
+    than 3 levels.
 
     Why every fold, not only the interior ones (an unseen viscosity inside the trained range looks
     like an interpolation): the model's θ axis is not density-free. The three training liquids
@@ -241,7 +247,6 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, fo
     and the estimator overconfident on such mixes (95 % coverage 0.50 over 2–600 cSt).
     """
     from ..models.gp import build_params
-    from .viscosity_noise import estimate_discrepancy
 
     th = X[:, 0].numpy()
     levels = np.unique(np.round(th, 9))
@@ -285,8 +290,6 @@ def model_observation(gp: GP, features, action=None) -> torch.Tensor:
             raise NonFiniteError("observation holds NaN/inf values; 11 finite feature values are required")
         y = stabilize_features(y, float(tr["floor"]))
         if "whitening" in tr:
-            from .viscosity_noise import NoiseWhitening
-
             if action is None:
                 raise ConfigError("this model whitens observations by the action: pass the action with the features")
             y = NoiseWhitening.from_meta(tr["whitening"]).apply(y, np.asarray(action, dtype=np.float64))

@@ -24,13 +24,14 @@ misses, measured on the simulated rig (and true of any re-grasped bottle):
    ≈ 0 for actions far apart). A filter that treats each step's error as independent becomes
    overconfident as soon as an action is repeated — and the MI-optimal action often is.
 
-   *Offset state* (:class:`GraspBias`, :class:`RunBelief`): the filter's state is
-   :math:`[\theta, o(x_1), \dots, o(x_K)]`, one block of offsets per distinct action visited, with
-   :math:`y' = f(\theta, x) + \sum_c b_c(x) + w`. Each component :math:`b_c` is a Gaussian process
-   over the action, :math:`\mathrm{Cov}[b_c(x), b_c(x')] = \sqrt{v_c(x) v_c(x')}\,\rho_c(x, x')\,\Sigma_c`,
-   so a new action's offset is a linear combination of the stored ones plus an independent part
-   (exact; a Markov-only version, tried first, let the optimizer "reset" the offset by alternating
-   two tilts). The components:
+   *Offset state* (:class:`GraspBias`, :class:`RunBelief`): with
+   :math:`y' = f(\theta, x) + s(x) + w`, :math:`s(x) = \sum_c b_c(x)`, the filter's state is
+   :math:`[\theta, s(x_1), \dots, s(x_K)]`, the offset sum at each distinct action visited. Each
+   component :math:`b_c` is a Gaussian process over the action,
+   :math:`\mathrm{Cov}[b_c(x), b_c(x')] = \sqrt{v_c(x) v_c(x')}\,\rho_c(x, x')\,\Sigma_c`, so a new
+   action's sum is a linear regression on the stored sums plus an independent part (exact; a
+   Markov-only version, tried first, let the optimizer "reset" the offset by alternating two
+   tilts). The components:
 
    * the grasp's (:math:`v \equiv 1`; :math:`\Sigma_b` and :math:`\ell_b` fitted to the products of GP
      residuals of recording pairs within the same training grasp session, a covariogram over the
@@ -44,12 +45,13 @@ misses, measured on the simulated rig (and true of any re-grasped bottle):
      "off" in the same direction over much of the box).
 
    The moments stay exact: the offsets enter linearly and are jointly Gaussian with :math:`\theta`,
-   so :math:`E[b \mid \theta]` is linear in :math:`\theta` and
-   :math:`\mathrm{Cov}[b, f(\theta, x)] = \Sigma_{b\theta}\Sigma_{\theta\theta}^{-1}\mathrm{Cov}[\theta, f]`;
+   so :math:`E[s \mid \theta]` is linear in :math:`\theta` and
+   :math:`\mathrm{Cov}[s, f(\theta, x)] = \Sigma_{s\theta}\Sigma_{\theta\theta}^{-1}\mathrm{Cov}[\theta, f]`;
    hence (with :math:`m, S_f, C_{\theta f}` the GP's exact uncertain-input moments)
-   :math:`E[y'] = m + \mu_b`,
-   :math:`\mathrm{Cov}[y'] = S_f - \sigma^2 I + \Sigma_w + \Sigma_{bb} + K + K^\top` with
-   :math:`K = \mathrm{Cov}[b, f]`, and :math:`\mathrm{Cov}[s, y'] = \mathrm{Cov}[s, f] + \Sigma_{s b}`.
+   :math:`E[y'] = m + \mu_s`,
+   :math:`\mathrm{Cov}[y'] = S_f - \sigma^2 I + \Sigma_w + \Sigma_{ss} + K + K^\top` with
+   :math:`K = \mathrm{Cov}[s, f]`, and, for the state z,
+   :math:`\mathrm{Cov}[z, y'] = \mathrm{Cov}[z, f] + \mathrm{Cov}[z, s]`.
    The mutual information for a candidate action uses the offsets predicted there from the whole
    history, so a repeated action's diminishing return is priced in.
 
@@ -71,7 +73,8 @@ from ..models.moments import scalar_belief_moments, scalar_moments_plan
 
 F64 = torch.float64
 
-__all__ = ["GraspBias", "NoiseWhitening", "RunBelief", "estimate_discrepancy", "estimate_grasp_bias", "estimate_whitening"]
+__all__ = ["OFFSET_NUGGET", "BiasedInformationObjective", "GraspBias", "NoiseWhitening", "OffsetComponent", "RunBelief",
+           "ScaleField", "estimate_discrepancy", "estimate_grasp_bias", "estimate_whitening", "offset_nugget"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -143,6 +146,21 @@ class NoiseWhitening:
         return w
 
 
+def _nearest_node(v: float, nodes: np.ndarray) -> int:
+    """Index of the evenly spaced ``nodes`` closest to ``v`` (clamped to the grid)."""
+    return int(np.clip(np.rint((v - nodes[0]) / (nodes[1] - nodes[0])), 0, nodes.size - 1))
+
+
+def _fill_from_nearest(grid: np.ndarray, filled: np.ndarray) -> np.ndarray:
+    """``grid`` with every unfilled node given the value of its nearest filled one (in place)."""
+    if not filled.all():
+        I, J = np.nonzero(filled)
+        for i, j in zip(*np.nonzero(~filled), strict=True):
+            k = np.argmin((I - i) ** 2 + (J - j) ** 2)
+            grid[i, j] = grid[I[k], J[k]]
+    return grid
+
+
 def estimate_whitening(theta, actions, Y, box_lower, box_upper, nodes: tuple[int, int] = (13, 13),
                        min_groups: int = 20, smooth_cells: float = 0.7) -> NoiseWhitening | None:
     """Estimate s(x) from repeated recordings of the same (θ, action); None if too few repeats.
@@ -173,19 +191,13 @@ def estimate_whitening(theta, actions, Y, box_lower, box_upper, nodes: tuple[int
         n = rows.size
         v = Y[rows].var(0, ddof=1).mean()
         f, a = A[rows[0]]
-        i = int(np.clip(np.rint((f - fn[0]) / (fn[1] - fn[0])), 0, nf - 1))
-        j = int(np.clip(np.rint((a - an[0]) / (an[1] - an[0])), 0, na - 1))
+        i, j = _nearest_node(f, fn), _nearest_node(a, an)
         ss[i, j] += (n - 1) * v
         dof[i, j] += n - 1
     filled = dof > 0
     logv = np.full((nf, na), np.nan)
     logv[filled] = np.log(np.maximum(ss[filled] / dof[filled], 1e-300))
-    if not filled.all():
-        I, J = np.nonzero(filled)
-        for i, j in zip(*np.nonzero(~filled), strict=True):
-            k = np.argmin((I - i) ** 2 + (J - j) ** 2)
-            logv[i, j] = logv[I[k], J[k]]
-    logv = gaussian_filter(logv, smooth_cells, mode="nearest")
+    logv = gaussian_filter(_fill_from_nearest(logv, filled), smooth_cells, mode="nearest")
     return NoiseWhitening(center=Y.mean(0), f_nodes=fn, a_nodes=an, log_scale=0.5 * logv)
 
 
@@ -253,8 +265,7 @@ class ScaleField:
 
 @dataclass(frozen=True)
 class OffsetComponent:
-    r"""A persistent offset over the action: covariance :math:`v(x)^{1/2} v(x')^{1/2}
-ho(x, x')\,\Sigma`."""
+    r"""A persistent offset over the action: covariance :math:`v(x)^{1/2} v(x')^{1/2}\,\rho(x, x')\,\Sigma`."""
 
     cov: torch.Tensor  # (E, E) Σ
     lengthscale: tuple[float, float]
@@ -529,8 +540,7 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
             continue
         ri, rj = R[rows[i[ok]]], R[rows[j[ok]]]
         f, a = A[rows[0]]
-        u = int(np.clip(np.rint((f - fn[0]) / (fn[1] - fn[0])), 0, nf - 1))
-        v = int(np.clip(np.rint((a - an[0]) / (an[1] - an[0])), 0, na - 1))
+        u, v = _nearest_node(f, fn), _nearest_node(a, an)
         acc[u, v] += (ri * rj).mean(1).sum()
         cnt[u, v] += ok.sum()
         M += ri.T @ rj
@@ -541,12 +551,7 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
     filled = cnt > 0
     var = np.full((nf, na), np.nan)
     var[filled] = acc[filled] / cnt[filled]
-    if not filled.all():
-        I, J = np.nonzero(filled)
-        for i, j in zip(*np.nonzero(~filled), strict=True):
-            k = np.argmin((I - i) ** 2 + (J - j) ** 2)
-            var[i, j] = var[I[k], J[k]]
-    var = np.maximum(gaussian_filter(var, smooth_cells, mode="nearest"), 0.0)
+    var = np.maximum(gaussian_filter(_fill_from_nearest(var, filled), smooth_cells, mode="nearest"), 0.0)
     Sd = _psd_clip(M / n_pairs)
     Sd = Sd / max(float(np.mean(np.diag(Sd))), 1e-300)
     field = ScaleField(torch.tensor(fn, dtype=F64), torch.tensor(an, dtype=F64), torch.tensor(var, dtype=F64))
@@ -867,10 +872,8 @@ class BiasedInformationObjective:
 
     def __init__(self, run: RunBelief):
         st = run.state
-        self.partial = run.gp.partial_moments(st.mean[:1], st.cov[:1, :1], [0])
-        self.var_t = st.cov[0, 0]
-        self.belief_cov = st.cov[:1, :1]
-        self.bias = run.bias
+        self.partial = run.gp.partial_moments(st.mean[:1].clone(), st.cov[:1, :1].clone(), [0])
+        self.var_t = st.cov[0, 0].clone()  # not a view: the filter's state buffer changes in place
         self.comps = run.comps
         self.E = E = run.E
         self.K = K = run.num_blocks
@@ -885,9 +888,7 @@ class BiasedInformationObjective:
             # all in torch, whose thread setting the CLI pins: numpy's threaded BLAS stalled now and
             # then on these 220×220 products (up to 30 ms against a 0.3 ms median)
             cov = st.cov
-            Lk = torch.from_numpy(run._chol)
-            Li = torch.linalg.solve_triangular(Lk, torch.eye(Lk.shape[0], dtype=F64), upper=False)
-            Kinv = Li.T @ Li
+            Kinv = torch.cholesky_inverse(torch.from_numpy(run._chol))  # K_ss^{-1} from its factor
             u = Kinv @ cov[1:, 0]  # K_ss^{-1} Σ_sθ
             M = Kinv @ (cov[1:, 1:] - torch.from_numpy(run.prior_offset_cov())) @ Kinv
             M4 = 0.5 * (M + M.T)

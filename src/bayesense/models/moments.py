@@ -213,6 +213,17 @@ class PartialMoments:
 SERIES_TERMS_MAX = 40  # beyond this many series terms, scalar_belief_moments takes the dense form
 
 
+def _series_terms(t: float) -> int:
+    """Terms of :math:`e^{a d_i d_j} = \\sum_n (a d_i d_j)^n / n!` to keep, ``t = a max d²``: until the
+    next term, relative to the first (t^(n-1)/n!), is below 1e-17; ``SERIES_TERMS_MAX + 1`` when
+    more would be needed (the caller then takes the dense form)."""
+    n_terms, term = 1, 1.0
+    while term > 1e-17 and n_terms <= SERIES_TERMS_MAX:
+        n_terms += 1
+        term *= t / n_terms
+    return n_terms
+
+
 def _series_factor(d: torch.Tensor, s: float, L: float, signal_var) -> torch.Tensor | None:
     r"""``(n, U)`` factor F with :math:`F^\top F = Q_u` for one uncertain dim (belief variance ``s``,
     lengthscale² ``L``, ``d`` = support − mean): the series of :func:`scalar_belief_moments`,
@@ -224,11 +235,7 @@ def _series_factor(d: torch.Tensor, s: float, L: float, signal_var) -> torch.Ten
     b = s * s / (2.0 * L * (L + 2.0 * s) * (L + s))
     c_h = 0.5 * (math.log1p(r) - 0.5 * math.log1p(2.0 * r))
     d2 = d * d
-    t = a * float(d2.max())
-    n_terms, term = 1, 1.0
-    while term > 1e-17 and n_terms <= SERIES_TERMS_MAX:
-        n_terms += 1
-        term *= t / n_terms
+    n_terms = _series_terms(a * float(d2.max()))
     if n_terms > SERIES_TERMS_MAX:
         return None
     # q h = α² (1 + r)^{-1/2} exp(-d²/(2(s + L))) exp(c_h - b d²)
@@ -297,11 +304,7 @@ def scalar_belief_moments(gp, mean, var, known, dim: int = 0, plan: ScalarMoment
     a = s / (L * (L + 2.0 * s))
     b = s * s / (2.0 * L * (L + 2.0 * s) * (L + s))
     E = plan.E
-    t = a * float(d2.max())
-    n_terms, term = 1, 1.0
-    while term > 1e-17 and n_terms <= SERIES_TERMS_MAX:  # term = t^(n-1) / n!: the n-th over the first
-        n_terms += 1
-        term *= t / n_terms
+    n_terms = _series_terms(a * float(d2.max()))
     if n_terms <= SERIES_TERMS_MAX:
         hm1 = np.expm1(c_h - b * d2)
         x = math.sqrt(a) * d
