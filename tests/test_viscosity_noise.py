@@ -18,6 +18,7 @@ import math
 import numpy as np
 import pytest
 import torch
+from scipy.linalg import solve_triangular
 
 from bayesense.errors import ConfigError, ModelFileError
 from bayesense.experiments.viscosity_noise import (
@@ -271,6 +272,12 @@ def test_near_repeated_actions_keep_the_offset_algebra_accurate(biased_gp):
     assert ev.max() / ev.min() > 1e5, ev.max() / ev.min()  # the regime the test is about
     # a backward-stable Cholesky reproduces its matrix to ~n eps |K|
     assert np.abs(rb._chol @ rb._chol.T - Kss).max() <= 1e-12 * np.abs(Kss).max()
+    # the factor's inverse, grown beside it, stays an inverse; a solve through it is a triangular solve's
+    n = Kss.shape[0]
+    assert np.abs(rb._linv @ rb._chol - np.eye(n)).max() <= 1e-9
+    rhs = np.random.default_rng(3).standard_normal((n, 3))
+    ref = solve_triangular(rb._chol, rhs, lower=True)
+    assert np.abs(rb._linv @ rhs - ref).max() <= 1e-10 * np.abs(ref).max()
     obj = rb.objective()
     for x in torch.tensor([[0.7, 6.0], [1.0, -10.0], [0.35, 20.0]], dtype=F64):
         st, _, ym, S, C = rb.predict_observation(x)

@@ -69,7 +69,7 @@ import torch
 
 from ..errors import ConfigError, ModelFileError, ShapeError
 from ..gaussian import Gaussian, cholesky
-from ..models.moments import scalar_belief_moments, scalar_moments_plan
+from ..models.moments import scalar_moments_np, scalar_moments_plan
 
 F64 = torch.float64
 
@@ -605,6 +605,15 @@ def offset_nugget(mean_var: float) -> float:
     return OFFSET_NUGGET * mean_var + NUGGET_FLOOR
 
 
+def _np_vector(v, size: int, name: str) -> np.ndarray:
+    """``v`` (tensor or array-like) as a float64 numpy vector of ``size`` values (a view when it can be)."""
+    a = v.detach().numpy() if isinstance(v, torch.Tensor) else np.asarray(v)
+    a = np.asarray(a, dtype=np.float64).reshape(-1)
+    if a.shape[0] != size:
+        raise ShapeError(f"{name} must have {size} values; got {a.shape[0]}")
+    return a
+
+
 REUSE_RHO = 0.999  # an action this correlated with a visited one reuses that action's offsets
 
 
@@ -625,8 +634,8 @@ class RunBelief:
     stored: appending it keeps every moment exact. Holding the sum, not each component, halves the
     state against one block per component (≤ 221 instead of ≤ 441 values for 20 steps of the
     viscosity model), which is what the update's cost scales with (its downdate is quadratic in it).
-    The Cholesky factor of :math:`K_{ss}` over the stored actions grows by a block row per new
-    action. The sum carries a nugget, an independent offset per distinct action of variance
+    The Cholesky factor of :math:`K_{ss}` over the stored actions, and its inverse, grow by a
+    block row per new action. The sum carries a nugget, an independent offset per distinct action of variance
     :func:`offset_nugget` (1e-6 of the offsets' mean variance there): it is part of the model, so
     the moments stay exact, and it bounds the condition number of :math:`K_{ss}` when the optimizer
     returns to near a visited action (without it, :math:`K_{ss}` reached a condition number of
@@ -663,10 +672,13 @@ class RunBelief:
                         mix.append(np.eye(self.C)[c] * w)
             self._ils2 = np.array(ils2).T  # (2, Q)
             self._mix = np.array(mix)  # (Q, C)
-            self._sig_all = np.stack(self._cov_np)  # (C, E, E)
+            self._sig_flat = np.stack(self._cov_np).reshape(self.C, -1)  # (C, E E): the Σ_c, flattened
             self._sv = np.zeros((0, self.C))  # sqrt v_c at the stored actions
             self._nug = np.zeros(0)  # the nugget's variance at the stored actions
-            self._chol = np.zeros((0, 0))  # lower Cholesky factor of K_ss, grown a block row per new action
+            # lower Cholesky factor L of K_ss and its inverse, each grown a block row per new action
+            # (views of capacity buffers: no copy per action)
+            self._chol = np.zeros((0, 0))
+            self._linv = np.zeros((0, 0))
 
     @property
     def theta(self) -> Gaussian:
@@ -736,8 +748,8 @@ class RunBelief:
         X = self.actions.numpy()
         vx = np.array([1.0 if comp.scale is None else max(comp.scale.at_float(float(x[0]), float(x[1])), 0.0)
                        for comp in self.comps])
-        Kxx = np.tensordot(vx, self._sig_all, axes=(0, 0))
-        nug = offset_nugget(float(np.trace(Kxx)) / E)
+        Kxx = (vx @ self._sig_flat).reshape(E, E)
+        nug = offset_nugget(float(Kxx.trace()) / E)
         Kxx[np.diag_indices(E)] += nug  # the nugget: its own, white across actions
         if K:
             dx = X - x
@@ -746,14 +758,16 @@ class RunBelief:
             if float(rho[k].min()) >= REUSE_RHO:
                 return m, (P if in_place else P.copy()), X, k, None
             # K_sx = sum_c k_c(X, x) Σ_c  (K E, E),  k_c(X, x) = rho_c sqrt(v_c(X) v_c(x))
-            Ksx = np.tensordot(rho * self._sv * np.sqrt(vx), self._sig_all, axes=(1, 0)).reshape(K * E, E)
-            # the two (K E)-sized products through torch (zero-copy views, strided corners included):
-            # its thread setting is the one the CLI pins; numpy's BLAS would spread these small
-            # products over threads, whose hand-off costs more than the product
+            Ksx = ((rho * self._sv * np.sqrt(vx)) @ self._sig_flat).reshape(K * E, E)
+            # the three (K E)-sized products through torch (zero-copy views, strided corners
+            # included): its thread setting is the one the CLI pins; numpy's BLAS would spread these
+            # small products over threads, whose hand-off costs more than the product. L^{-1} is kept
+            # beside L so that W is a product, not a triangular solve: in the loop, after a
+            # recording, the solve's first call cost 0.14 ms against 0.03 ms for the product
             t = torch.from_numpy
-            Lt = t(self._chol)
-            W = torch.linalg.solve_triangular(Lt, t(Ksx), upper=False)  # L^{-1} K_sx
-            G = torch.linalg.solve_triangular(Lt.T, W, upper=True).numpy()  # (K E, E): s_new = G^T s + e
+            Li = t(self._linv)
+            W = Li @ t(Ksx)  # L^{-1} K_sx
+            G = (Li.T @ W).numpy()  # (K E, E): s_new = G^T s + e
             W = W.numpy()
             F = Kxx - W.T @ W  # the new action's part not explained by the stored sums
             F = 0.5 * (F + F.T)
@@ -761,7 +775,7 @@ class RunBelief:
             C_new = (t(P[:, 1:]) @ t(G)).numpy()  # (n, E) Cov[state, s_new]
             V_new = G.T @ C_new[1:] + F
         else:
-            W = np.zeros((0, E))
+            W = G = np.zeros((0, E))
             F = Kxx
             m_new = np.zeros(E)
             C_new = np.zeros((n, E))
@@ -770,7 +784,7 @@ class RunBelief:
             LF = np.linalg.cholesky(F)
         except np.linalg.LinAlgError:  # F ≥ nugget in exact arithmetic; rounding only
             LF = cholesky(torch.from_numpy(F), name="offset conditional covariance", warn=False).numpy()
-        grow = (W, LF, np.sqrt(vx), nug)
+        grow = (W, G, LF, np.sqrt(vx), nug)
         if in_place:
             P2 = Bn[:n + E, :n + E]
         else:
@@ -782,26 +796,50 @@ class RunBelief:
         return np.concatenate([m, m_new]), P2, np.concatenate([X, x.reshape(1, 2)]), K, grow
 
     def _commit_chol(self, grow) -> None:
-        """Append the new action's block row ``[W^T, chol F]`` to the Cholesky factor of ``K_ss``."""
-        W, LF, sv, nug = grow
+        """Append the new action's block row ``[W^T, chol F]`` to the Cholesky factor L of ``K_ss``, and
+        ``[-LF^{-1} W^T L^{-1}, LF^{-1}]`` (``LF = chol F``) to its inverse.
+
+        The inverse's rows follow from L's by block forward substitution, with rounding error of
+        order cond(L) times the unit roundoff: measured max |L^{-1} L - I| ≤ 3e-10 at cond(K_ss) = 2e8
+        (40 actions 0.003 Hz apart; the nugget bounds the condition number), and a solve through it
+        agrees with a triangular solve to 2e-13 relative. A test checks both on 30 near-repeated
+        actions.
+        """
+        W, G, LF, sv, nug = grow
         m, E = W.shape[0], LF.shape[0]
-        L = np.zeros((m + E, m + E))
-        L[:m, :m] = self._chol
-        L[m:, :m] = W.T
-        L[m:, m:] = LF
-        self._chol = L
+        B = self.__dict__.get("_Lbuf")
+        if B is None or B.shape[0] < m + E:  # grow the capacity (amortized: no copy per action)
+            B2 = np.zeros((max(m + E, 64, 2 * (0 if B is None else B.shape[0])),) * 2)
+            B2[:m, :m] = self._chol
+            self._Lbuf = B = B2
+        B[m:m + E, :m] = W.T
+        B[m:m + E, m:m + E] = LF
+        B[:m, m:m + E] = 0.0
+        self._chol = B[:m + E, :m + E]  # a view of the buffer's corner
+        # L^{-1} grows by the block row [-LF^{-1} W^T L^{-1}, LF^{-1}]
+        Bi = self.__dict__.get("_Libuf")
+        if Bi is None or Bi.shape[0] < m + E:
+            Bi2 = np.zeros(B.shape)
+            Bi2[:m, :m] = self._linv
+            self._Libuf = Bi = Bi2
+        LFi = np.linalg.inv(LF)
+        Bi[m:m + E, :m] = -LFi @ G.T  # W^T L^{-1} = G^T
+        Bi[m:m + E, m:m + E] = LFi
+        Bi[:m, m:m + E] = 0.0
+        self._linv = Bi[:m + E, :m + E]
         self._sv = np.vstack([self._sv, sv])
         self._nug = np.append(self._nug, nug)
 
-    def _predict(self, x: torch.Tensor, in_place: bool = False):
-        m, P, X, k, grow = self._extend(x.numpy(), in_place)
+    def _predict(self, x: np.ndarray, in_place: bool = False):
+        m, P, X, k, grow = self._extend(x, in_place)
         sel = self.block_index(k)
-        mo = scalar_belief_moments(self.gp, float(m[0]), float(P[0, 0]), x, plan=self._mplan)  # f's moments under the θ marginal
-        C_sf = np.outer(P[:, 0], mo.cross_cov[0].numpy() / P[0, 0])  # (n, E) Cov[state, f] by Gaussian conditioning on θ
+        # f's moments under the θ marginal (numpy throughout: no tensors on the update's hot path)
+        f_mean, f_cov, f_cross = scalar_moments_np(self._mplan, float(m[0]), float(P[0, 0]), x)
+        C_sf = np.outer(P[:, 0], f_cross / P[0, 0])  # (n, E) Cov[state, f] by Gaussian conditioning on θ
         PH = P[:, sel]  # (n, E) Cov[state, offset sum]
         Kbf = C_sf[sel]  # Cov[offset sum, f]
-        S = mo.cov.numpy() + self._adjust_np + PH[sel] + Kbf + Kbf.T
-        y_mean = mo.mean.numpy() + m[sel]
+        S = f_cov + self._adjust_np + PH[sel] + Kbf + Kbf.T
+        y_mean = self._mplan.mean_const_np + f_mean + m[sel]
         return m, P, X, y_mean, 0.5 * (S + S.T), C_sf + PH, grow
 
     def predict_observation(self, x: torch.Tensor):
@@ -810,8 +848,7 @@ class RunBelief:
         Returns ``(state, actions, y_mean (E,), S (E, E), C (n, E) = Cov[state, y])``, ``state`` being
         the belief with the action's offset block in place.
         """
-        x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
-        m, P, X, y_mean, S, C, _ = self._predict(x)
+        m, P, X, y_mean, S, C, _ = self._predict(_np_vector(x, 2, "action"))
         t = torch.from_numpy
         return Gaussian(t(m), t(P)), t(X), t(y_mean), t(S), t(C)
 
@@ -819,12 +856,12 @@ class RunBelief:
         """Condition on the model-space observation ``y_model`` at action ``x``; returns log p(y)."""
         from .viscosity import update_belief
 
-        x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
         if self.bias is None:
+            x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
             upd = update_belief(self.model, self.state, x, y_model)
             self.state = upd.filtered
             return float(upd.log_likelihood)
-        m, P, X, y_mean, S, C, grow = self._predict(x, in_place=True)
+        m, P, X, y_mean, S, C, grow = self._predict(_np_vector(x, 2, "action"), in_place=True)
         try:
             L = np.linalg.cholesky(S)
         except np.linalg.LinAlgError:  # the library's jittered factorization (reports what it added)
@@ -833,7 +870,7 @@ class RunBelief:
         # scipy costs more in call overhead and copies than the arithmetic at these sizes
         Li = np.linalg.inv(L)
         W = Li @ C.T  # (E, n)
-        resid = torch.as_tensor(y_model, dtype=F64).numpy() - y_mean
+        resid = _np_vector(y_model, self.E, "observation") - y_mean
         z = Li @ resid
         # P ← P - W^T W in place in the buffer (one BLAS call on the strided corner, no n×n
         # temporaries). The result is symmetric to rounding (bitwise with the BLAS here); the small

@@ -291,8 +291,16 @@ def scalar_belief_moments(gp, mean, var, known, dim: int = 0, plan: ScalarMoment
         raise ShapeError(f"known inputs must have D-1={plan.D - 1} values; got {known.shape[0]}")
     mu = float(as_tensor(mean, name="belief mean").reshape(()))
     s = float(as_tensor(var, name="belief variance").reshape(()))
+    mt, S, C = scalar_moments_np(plan, mu, s, known.detach().numpy())
+    t_ = torch.from_numpy
+    return Moments(plan.mean_const + t_(mt), t_(S), t_(C[None, :]))
+
+
+def scalar_moments_np(plan: ScalarMomentsPlan, mu: float, s: float, known: np.ndarray):
+    """The numpy core of :func:`scalar_belief_moments`, inputs unchecked: ``(mean − the model's
+    constant mean (E,), cov (E, E), cross_cov (E,))`` (a filter's hot path: no tensors are made)."""
     Zk, beta, B, Zd = plan.Zk, plan.beta, plan.B, plan.Zd
-    diff = Zk - known.detach().numpy() / plan.lsk
+    diff = Zk - known / plan.lsk
     L = plan.L
     d = Zd - mu  # (U,)
     d2 = d * d
@@ -325,8 +333,7 @@ def scalar_belief_moments(gp, mean, var, known, dim: int = 0, plan: ScalarMoment
         trBQ = float(w @ ((B * np.exp(logR)) @ w))
     S = Sf + (plan.sv - trBQ + plan.nv) * np.eye(E)
     C = (w * d) @ beta * (s / (s + L))  # (E,)
-    t_ = torch.from_numpy
-    return Moments(plan.mean_const + t_(mt), t_(0.5 * (S + S.T)), t_(C[None, :]))
+    return mt, 0.5 * (S + S.T), C
 
 
 class ScalarMomentsPlan(NamedTuple):
@@ -347,6 +354,7 @@ class ScalarMomentsPlan(NamedTuple):
     sv: float
     nv: float
     mean_const: torch.Tensor
+    mean_const_np: np.ndarray  # (E,) or () the same, numpy
 
 
 def scalar_moments_plan(gp, dim: int = 0) -> ScalarMomentsPlan:
@@ -365,4 +373,5 @@ def scalar_moments_plan(gp, dim: int = 0) -> ScalarMomentsPlan:
     return ScalarMomentsPlan(p, dim, D, p.output_dim, np.ascontiguousarray(Z[:, k_idx] / lsk),
                              np.ascontiguousarray(Z[:, dim]), lsk, float(ls[dim]) ** 2,
                              p.beta.detach().numpy(), B.numpy(), B, math.log(float(p.signal_var)),
-                             float(p.signal_var), float(p.noise_var), p.mean_const.detach())
+                             float(p.signal_var), float(p.noise_var), p.mean_const.detach(),
+                             p.mean_const.detach().numpy())
