@@ -13,6 +13,7 @@ References:
 
 from __future__ import annotations
 
+import functools
 import math
 
 import numpy as np
@@ -20,7 +21,7 @@ import pytest
 import torch
 from scipy.linalg import solve_triangular
 
-from bayesense.errors import ConfigError, ModelFileError
+from bayesense.errors import ConfigError, ModelFileError, NonFiniteError, ShapeError
 from bayesense.experiments.viscosity_noise import (
     OFFSET_NUGGET,
     BiasedInformationObjective,
@@ -30,6 +31,7 @@ from bayesense.experiments.viscosity_noise import (
     ScaleField,
     estimate_discrepancy,
     estimate_grasp_bias,
+    estimate_theta_jitter,
     estimate_whitening,
     offset_nugget,
 )
@@ -111,10 +113,17 @@ def test_grasp_bias_fit_recovers_the_model():
         estimate_grasp_bias(R[:5], acts[:5], np.arange(5), 1.0)  # no session with two recordings
 
 
-@pytest.fixture(scope="module", params=["grasp", "grasp+discrepancy", "grasp+discrepancy+long"])
+@pytest.fixture(scope="module", params=["grasp", "grasp+discrepancy", "grasp+discrepancy+long",
+                                        "grasp+discrepancy+long+jitter"])
 def biased_gp(request):
+    return _toy_biased_gp(request.param)
+
+
+@functools.cache
+def _toy_biased_gp(kind: str):
     """A small sensor-like GP over [θ, f, φ] with E=3 outputs and a noise model in its meta:
-    the grasp offset alone, or with an action-dependent discrepancy offset as a second component."""
+    the grasp offset alone, or with an action-dependent discrepancy offset as a second component
+    (its correlation with a long-range share; and with θ's per-recording jitter, σ_ε² = 0.05)."""
     gen = torch.Generator().manual_seed(5)
     n = 300
     X = torch.stack([torch.rand(n, generator=gen, dtype=F64) * 3,
@@ -126,12 +135,13 @@ def biased_gp(request):
     nv = float(gp.params.noise_var)
     N = nv * torch.tensor([[1.0, 0.3, 0.1], [0.3, 1.0, 0.2], [0.1, 0.2, 1.0]], dtype=F64)
     bias = GraspBias(N, 0.5 * N, (0.1, 8.0))
-    if request.param.startswith("grasp+discrepancy"):
+    if kind.startswith("grasp+discrepancy"):
         fn, an = torch.linspace(0.3, 1.1, 5, dtype=F64), torch.linspace(-25, 25, 3, dtype=F64)
         var = 0.02 + 0.3 * nv * (fn[:, None] - 0.3) * torch.ones(1, 3, dtype=F64)
         Sd = torch.tensor([[1.0, -0.2, 0.0], [-0.2, 1.0, 0.4], [0.0, 0.4, 1.0]], dtype=F64)
-        long = (0.4, (1.5, 90.0)) if request.param.endswith("long") else (0.0, None)
-        bias = GraspBias(N, 0.5 * N, (0.1, 8.0), Sd, (0.25, 30.0), ScaleField(fn, an, var), *long)
+        long = (0.4, (1.5, 90.0)) if "long" in kind else (0.0, None)
+        jit = 0.05 if kind.endswith("jitter") else 0.0  # θ's per-recording perturbation
+        bias = GraspBias(N, 0.5 * N, (0.1, 8.0), Sd, (0.25, 30.0), ScaleField(fn, an, var), *long, jit)
     gp.meta = {**gp.meta, "grasp_bias": bias.to_meta()}
     return gp
 
@@ -160,7 +170,9 @@ def test_predicted_observation_moments_match_monte_carlo(biased_gp):
         M = 100_000
         Ls = torch.linalg.cholesky(st.cov + 1e-12 * torch.eye(st.cov.shape[0], dtype=F64))
         s = st.mean + torch.randn(M, st.cov.shape[0], generator=gen, dtype=F64) @ Ls.T
-        z = torch.cat([s[:, :1], torch.tensor(x, dtype=F64).expand(M, 2)], 1)
+        # the GP's input: θ plus the recording's own perturbation ε ~ N(0, σ_ε²) (0 without jitter)
+        u = s[:, :1] + math.sqrt(rb.bias.theta_jitter) * torch.randn(M, 1, generator=gen, dtype=F64)
+        z = torch.cat([u, torch.tensor(x, dtype=F64).expand(M, 2)], 1)
         fm, fv = gp.predict(z)  # predictive incl. the GP's noise
         latent = (fv - gp.params.noise_var).clamp_min(0).reshape(M, -1)  # (M, 1) or (M, E)
         f = fm + latent.sqrt() * torch.randn(M, E, generator=gen, dtype=F64)
@@ -213,7 +225,8 @@ def test_update_is_gaussian_conditioning_and_objective_is_its_mi(biased_gp):
 def test_offset_sum_state_equals_the_batch_gaussian_with_theta_known(biased_gp):
     """With θ known (prior variance 1e-12) the model is linear-Gaussian: the observations are jointly
     N(f(θ, X), blockdiag(GP variance I + white noise) + [K(x_i, x_j)]), K the sum of the components'
-    kernels plus the sum's nugget. The filter's sequential log-likelihoods (each new action's offset
+    kernels plus the sum's nugget (with θ's per-recording jitter, f(θ, x) and the GP variance are
+    the uncertain-input moments at N(θ, σ_ε²), independent across steps). The filter's sequential log-likelihoods (each new action's offset
     sum regressed on the stored sums) must add up to that batch density, and its next-observation
     moments must equal the batch conditional (exact up to θ's 1e-12 variance)."""
     gp = biased_gp
@@ -224,9 +237,18 @@ def test_offset_sum_state_equals_the_batch_gaussian_with_theta_known(biased_gp):
     nh = 6
     T, E = acts.shape[0], 3
     z = torch.cat([torch.full((T, 1), 1.2, dtype=F64), acts], 1)
+    jit = bias.theta_jitter
     with torch.no_grad():
-        fm, fv = gp.predict(z)
-    latent = (fv - gp.params.noise_var).clamp_min(0).reshape(T, -1).expand(T, E)
+        if jit == 0:
+            fm, fv = gp.predict(z)
+            f_cov = [torch.diag((fv - gp.params.noise_var).clamp_min(0).reshape(T, -1).expand(T, E)[t])
+                     for t in range(T)]
+        else:
+            # θ known, each recording's input θ + ε with its own ε ~ N(0, σ_ε²): the f-parts are
+            # independent across steps with the GP's uncertain-input moments (general code path)
+            mo = gp.moments(z, torch.diag(torch.tensor([jit, 0.0, 0.0], dtype=F64)).expand(T, 3, 3))
+            fm = mo.mean
+            f_cov = [mo.cov[t] - gp.params.noise_var * torch.eye(E, dtype=F64) for t in range(T)]
     Kb = torch.zeros(T * E, T * E, dtype=F64)
     for comp in comps:
         Kb += torch.kron(comp.kernel(acts, acts), comp.cov)
@@ -235,7 +257,7 @@ def test_offset_sum_state_equals_the_batch_gaussian_with_theta_known(biased_gp):
                         for t in range(T)], dtype=F64)
     same = (acts[:, None, :] == acts[None, :, :]).all(-1).to(F64)
     Kb += torch.kron(same * nug.sqrt()[:, None] * nug.sqrt()[None, :], torch.eye(E, dtype=F64))
-    Sig = Kb + torch.block_diag(*[torch.diag(latent[t]) + bias.white_cov for t in range(T)])
+    Sig = Kb + torch.block_diag(*[f_cov[t] + bias.white_cov for t in range(T)])
     gen = torch.Generator().manual_seed(4)
     y = fm.reshape(-1) + torch.linalg.cholesky(Sig) @ torch.randn(T * E, generator=gen, dtype=F64)
     rb = RunBelief(gp, (1.2, 1e-12))
@@ -372,3 +394,68 @@ def test_discrepancy_correlation_share_is_recovered():
     assert back.disc_long_share == pytest.approx(info["long_share"]) and back.components[1].long_share > 0
     with pytest.raises(ModelFileError):
         GraspBias.from_meta({**fit.to_meta(), "disc_long_share": 1.5}, E)
+
+
+def _jittered_rows(gp, bias, s2, n, gen):
+    """Rows of y' = f(θ + ε, x) + offsets + w with ε ~ N(0, s2) drawn explicitly: f sampled from the
+    GP's predictive at the perturbed input, the offsets (grasp + discrepancy at x) and the white
+    noise independently per row."""
+    th = 0.3 + 2.4 * torch.rand(n, generator=gen, dtype=F64)
+    acts = torch.stack([0.3 + 0.8 * torch.rand(n, generator=gen, dtype=F64),
+                        -25 + 50 * torch.rand(n, generator=gen, dtype=F64)], 1)
+    u = th + math.sqrt(s2) * torch.randn(n, generator=gen, dtype=F64)
+    with torch.no_grad():
+        fm, fv = gp.predict(torch.cat([u[:, None], acts], 1))
+    E = fm.shape[1]
+    latent = (fv - gp.params.noise_var).clamp_min(0).reshape(n, -1).expand(n, E)
+    y = fm + latent.sqrt() * torch.randn(n, E, generator=gen, dtype=F64)
+    y = y + torch.randn(n, E, generator=gen, dtype=F64) @ torch.linalg.cholesky(bias.white_cov).T
+    for comp in bias.components:
+        Lc = torch.linalg.cholesky(comp.cov + 1e-12 * torch.eye(E, dtype=F64))
+        y = y + comp.var_at(acts).sqrt()[:, None] * (torch.randn(n, E, generator=gen, dtype=F64) @ Lc.T)
+    return th, acts, y
+
+
+@pytest.mark.parametrize("s2", [0.0, 0.04])
+def test_theta_jitter_is_recovered_by_maximum_likelihood(s2):
+    """Rows drawn with θ perturbed by a known N(0, s2) (explicit sampling, not the moments the fit
+    uses): the fit must land within 3 of its own sandwich standard errors, which must be small
+    enough for that to say something (< 0.02)."""
+    gp = _toy_biased_gp("grasp+discrepancy")
+    bias = RunBelief(gp, (1.5, 1.0)).bias
+    th, acts, y = _jittered_rows(gp, bias, s2, 1500, torch.Generator().manual_seed(31))
+    est, info = estimate_theta_jitter(gp, bias, th, acts, y)
+    assert info["rows"] == info["clusters"] == 1500
+    assert 0 < info["se"] < 0.02
+    assert abs(est - s2) <= 3 * info["se"], (est, info)
+    assert (info["loglik_gain"] > 0) == (est > 0)
+
+
+def test_theta_jitter_bad_input():
+    gp = _toy_biased_gp("grasp+discrepancy")
+    bias = RunBelief(gp, (1.5, 1.0)).bias
+    th, acts, y = _jittered_rows(gp, bias, 0.01, 20, torch.Generator().manual_seed(2))
+    with pytest.raises(ShapeError):
+        estimate_theta_jitter(gp, bias, th[:10], acts, y)
+    with pytest.raises(ShapeError):
+        estimate_theta_jitter(gp, bias, th, acts, y[:, :2])
+    y_bad = y.clone()
+    y_bad[3, 1] = float("nan")
+    with pytest.raises(NonFiniteError):
+        estimate_theta_jitter(gp, bias, th, acts, y_bad)
+    with pytest.raises(ConfigError):
+        estimate_theta_jitter(gp, bias, th, acts, y, max_var=0.0)
+
+
+def test_theta_jitter_in_the_model_file(biased_gp):
+    """theta_jitter round-trips through the model's meta; absent means 0 (older files); negative
+    or non-finite is a malformed file."""
+    gp = biased_gp
+    E = gp.output_dim
+    meta = dict(gp.meta["grasp_bias"])
+    meta.pop("theta_jitter", None)
+    assert GraspBias.from_meta(meta, E).theta_jitter == 0.0
+    assert GraspBias.from_meta({**meta, "theta_jitter": 0.07}, E).to_meta()["theta_jitter"] == 0.07
+    for bad in (-0.01, float("nan"), "x"):
+        with pytest.raises(ModelFileError):
+            GraspBias.from_meta({**meta, "theta_jitter": bad}, E)

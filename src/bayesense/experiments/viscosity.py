@@ -37,6 +37,7 @@ from .viscosity_noise import (
     RunBelief,
     estimate_discrepancy,
     estimate_grasp_bias,
+    estimate_theta_jitter,
     estimate_whitening,
 )
 
@@ -112,6 +113,7 @@ def train_sensor_model(
     whiten: bool = True,
     grasp_bias: bool = True,
     discrepancy: bool = True,
+    theta_jitter: bool = True,
 ) -> TrainResult:
     """Collect the paper's training set on the rig (or read ``data``) and fit the sensor model.
 
@@ -131,6 +133,9 @@ def train_sensor_model(
             or a user table with a grasp column).
         discrepancy: with ``grasp_bias``, also fit the model's error at an unseen liquid from
             leave-one-liquid-out residuals of every training liquid (:func:`_discrepancy`).
+        theta_jitter: with ``grasp_bias``, also fit the variance of a per-recording perturbation
+            of θ by maximum likelihood on the held-out sessions
+            (:func:`.viscosity_noise.estimate_theta_jitter`).
 
     Choices within the paper's protocol (5070 recordings, 297 grid-initialized pseudo-inputs,
     shared hyperparameters, FITC and VFE compared on held-out NLL):
@@ -205,6 +210,12 @@ def train_sensor_model(
                 fit = dataclasses.replace(fit, disc_cov=Sd, disc_lengthscale=lsd, disc_scale=field,
                                           disc_long_share=dinfo["long_share"],
                                           disc_long_lengthscale=tuple(dinfo["long_lengthscale"]))
+        if theta_jitter and nv >= 2:
+            # on the held-out sessions (they took part only in early stopping and the FITC/VFE
+            # choice): in-sample residuals are shrunk toward the GP's mean
+            s2, bias_info["theta_jitter"] = estimate_theta_jitter(
+                gp, fit, Xv[:, 0], Xv[:, 1:], Yv, np.asarray(groups)[vmask.numpy()])
+            fit = dataclasses.replace(fit, theta_jitter=s2)
         bias_meta = fit.to_meta()
     gp.meta = {
         "experiment": EXPERIMENT,

@@ -1,6 +1,6 @@
 r"""The viscosity sensor's noise, as a run sees it: heteroscedastic in the action, correlated within a grasp.
 
-Two facts about the tactile features that the paper's homoscedastic, independent-noise sensor model
+Three facts about the tactile features that the paper's homoscedastic, independent-noise sensor model
 misses, measured on the simulated rig (and true of any re-grasped bottle):
 
 1. **The noise level depends on the action** by more than an order of magnitude. At f ≤ 0.6 Hz
@@ -55,6 +55,17 @@ misses, measured on the simulated rig (and true of any re-grasped bottle):
    The mutual information for a candidate action uses the offsets predicted there from the whole
    history, so a repeated action's diminishing return is priced in.
 
+3. **A recording's effective viscosity scatters around its label.** On held-out grasp sessions
+   the features look as if θ itself were perturbed a little per recording (the grip and the
+   liquid's state change the damping the pads feel). *θ jitter* (:func:`estimate_theta_jitter`):
+   :math:`y' = f(\theta + \varepsilon, x) + s(x) + w`, :math:`\varepsilon \sim \mathcal N(0,
+   \sigma_\varepsilon^2)` per recording, the variance fitted by maximum likelihood on the held-out
+   sessions (input noise on one GP input, as in NIGP). Exact: f's moments are taken at the input
+   :math:`u = \theta + \varepsilon` with variance :math:`\Sigma_{\theta\theta} + \sigma_\varepsilon^2`,
+   and :math:`\mathrm{Cov}[z, f] = \mathrm{Cov}[z, \theta]\,\mathrm{Var}[u]^{-1}\mathrm{Cov}[u, f]`.
+   It caps what one recording can say about θ (at most :math:`1/\sigma_\varepsilon^2` of
+   information), which matters exactly where the model is sharpest.
+
 Models without these entries in their metadata (older files, or user tables without repeated
 actions / grasp sessions) run exactly as before: homoscedastic, independent steps.
 """
@@ -67,14 +78,15 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import ConfigError, ModelFileError, ShapeError
+from ..errors import ConfigError, ModelFileError, NonFiniteError, ShapeError
 from ..gaussian import Gaussian, cholesky
 from ..models.moments import scalar_moments_np, scalar_moments_plan
 
 F64 = torch.float64
 
 __all__ = ["OFFSET_NUGGET", "BiasedInformationObjective", "GraspBias", "NoiseWhitening", "OffsetComponent", "RunBelief",
-           "ScaleField", "estimate_discrepancy", "estimate_grasp_bias", "estimate_whitening", "offset_nugget"]
+           "ScaleField", "estimate_discrepancy", "estimate_grasp_bias", "estimate_theta_jitter", "estimate_whitening",
+           "offset_nugget"]
 
 
 # ------------------------------------------------------------------------------------------------
@@ -319,6 +331,7 @@ class GraspBias:
     disc_scale: ScaleField | None = None
     disc_long_share: float = 0.0
     disc_long_lengthscale: tuple[float, float] | None = None
+    theta_jitter: float = 0.0  # variance of a per-recording perturbation of θ: y = f(θ + ε, x) + ...
 
     @property
     def white_cov(self) -> torch.Tensor:
@@ -343,6 +356,8 @@ class GraspBias:
             if self.disc_long_share > 0:
                 d.update({"disc_long_share": float(self.disc_long_share),
                           "disc_long_lengthscale": list(self.disc_long_lengthscale)})
+        if self.theta_jitter > 0:
+            d["theta_jitter"] = float(self.theta_jitter)
         return d
 
     @classmethod
@@ -356,7 +371,8 @@ class GraspBias:
                     None if d.get("disc_scale") is None else ScaleField.from_meta(d["disc_scale"]),
                     float(d.get("disc_long_share", 0.0)),
                     None if d.get("disc_long_lengthscale") is None
-                    else (float(d["disc_long_lengthscale"][0]), float(d["disc_long_lengthscale"][1])))
+                    else (float(d["disc_long_lengthscale"][0]), float(d["disc_long_lengthscale"][1])),
+                    float(d.get("theta_jitter", 0.0)))
         except (KeyError, TypeError, ValueError, IndexError, RuntimeError) as exc:
             raise ModelFileError(f"the model's noise-model entry is malformed ({exc})") from exc
         covs = [g.noise_cov, g.bias_cov] + ([] if g.disc_cov is None else [g.disc_cov])
@@ -364,7 +380,7 @@ class GraspBias:
                + ([g.disc_long_lengthscale] if g.disc_long_share > 0 else []))
         ok = (all(c.shape == (E, E) and bool(torch.isfinite(c).all()) for c in covs)
               and all(ls is not None and math.isfinite(v) and v > 0 for ls in lss for v in ls)
-              and 0.0 <= g.disc_long_share <= 1.0)
+              and 0.0 <= g.disc_long_share <= 1.0 and math.isfinite(g.theta_jitter) and g.theta_jitter >= 0)
         if ok:
             ok = (float(torch.linalg.eigvalsh(g.white_cov).min()) > 0
                   and float(torch.linalg.eigvalsh(g.bias_cov).min()) >= -1e-12
@@ -372,7 +388,7 @@ class GraspBias:
         if not ok:
             raise ModelFileError(f"the model's noise-model entry is invalid: covariances must be {E}x{E}, "
                                  "0 <= bias_cov < noise_cov, disc_cov >= 0, lengthscales > 0, "
-                                 "0 <= disc_long_share <= 1")
+                                 "0 <= disc_long_share <= 1, theta_jitter >= 0")
         return g
 
 
@@ -593,6 +609,85 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
     return torch.tensor(Sd, dtype=F64), (float(lengthscale[0]), float(lengthscale[1])), field, info
 
 
+def estimate_theta_jitter(gp, bias: GraspBias, theta, actions, Y, groups=None, max_var: float = 1.0) -> tuple[float, dict]:
+    r"""The variance :math:`\sigma_\varepsilon^2` of a per-recording perturbation of θ, by maximum likelihood on held-out rows.
+
+    The sensor model with it is :math:`y' = f(\theta + \varepsilon, x) + s(x) + w`,
+    :math:`\varepsilon \sim \mathcal N(0, \sigma_\varepsilon^2)` independent per recording: a
+    recording's *effective* viscosity scatters around its label (the grasp's contact and the
+    liquid's state change the damping the pads feel), as in a GP with input noise (McHutchon &
+    Rasmussen 2011, "NIGP"), here on the one input the estimator is after. The filter's moments
+    stay exact: f is evaluated at the uncertain input :math:`u = \theta + \varepsilon`, whose
+    belief has variance :math:`\Sigma_{\theta\theta} + \sigma_\varepsilon^2`, and
+    :math:`\mathrm{Cov}[\text{state}, f] = \mathrm{Cov}[\text{state}, \theta]\,\mathrm{Var}[u]^{-1}\,\mathrm{Cov}[u, f]`.
+
+    Each row ``k`` (known θ_k and action x_k, whitened features y_k) has, under the model, the
+    marginal :math:`\mathcal N(E[f(\theta_k + \varepsilon, x_k)],\ \mathrm{Cov}[f] + \Sigma_w +
+    \Sigma_b + v_d(x_k)\Sigma_d)` (the GP's exact uncertain-input moments, the white noise, the
+    grasp offset and the discrepancy offset at that action, as the filter sees a first step);
+    :math:`\sigma_\varepsilon^2` maximizes the sum of these log-densities over the rows, on
+    ``[0, max_var]``. Rows of one grasp session share offsets, so this is a composite likelihood:
+    its standard error is the sandwich form with the sessions (``groups``) as clusters.
+
+    The rows must be held out from the GP's fit (the model selection's validation sessions): in-
+    sample residuals are shrunk toward the GP's mean, and were calibrated along θ (≈ 0).
+
+    Returns:
+        ``(σ², info)``: info holds ``theta_jitter``, ``se`` (sandwich), ``loglik_gain`` (at σ²
+        against 0), ``rows`` and ``clusters``.
+    """
+    from scipy.optimize import minimize_scalar
+
+    th = np.asarray(theta, float).reshape(-1)
+    A = np.asarray(actions, float).reshape(-1, 2)
+    Yn = np.asarray(Y, float)
+    if not (th.shape[0] == A.shape[0] == Yn.shape[0]) or th.shape[0] < 2:
+        raise ShapeError(f"theta {th.shape}, actions {A.shape} and Y {Yn.shape} need equal rows (≥ 2)")
+    if not (np.isfinite(th).all() and np.isfinite(A).all() and np.isfinite(Yn).all()):
+        raise NonFiniteError("theta, actions and Y hold NaN/inf values; finite values are required")
+    if Yn.ndim != 2 or Yn.shape[1] != gp.output_dim:
+        raise ShapeError(f"Y must be (N, {gp.output_dim}); got {Yn.shape}")
+    if not (math.isfinite(max_var) and max_var > 0):
+        raise ConfigError(f"max_var must be finite and > 0; got {max_var}")
+    plan = scalar_moments_plan(gp, 0)
+    E = plan.E
+    base = (bias.white_cov - plan.nv * torch.eye(E, dtype=F64)).numpy()
+    At = torch.from_numpy(A)
+    offs = sum(comp.var_at(At).numpy()[:, None, None] * comp.cov.numpy()[None] for comp in bias.components)
+    fixed = base[None] + offs  # (N, E, E): everything but f's moments
+    resid0 = Yn - plan.mean_const_np
+
+    def row_nll(s2: float) -> np.ndarray:
+        out = np.empty(th.shape[0])
+        for k in range(th.shape[0]):
+            mt, Sf, _ = scalar_moments_np(plan, float(th[k]), max(s2, 1e-12), A[k])
+            L = np.linalg.cholesky(Sf + fixed[k])
+            z = np.linalg.solve(L, resid0[k] - mt)
+            out[k] = 0.5 * (z @ z) + np.log(np.diag(L)).sum() + 0.5 * E * math.log(2 * math.pi)
+        return out
+
+    res = minimize_scalar(lambda v: float(row_nll(v).sum()), bounds=(0.0, max_var), method="bounded",
+                          options={"xatol": 1e-5})
+    s2 = float(res.x)
+    nll0 = float(row_nll(0.0).sum())
+    if nll0 <= float(res.fun):
+        s2 = 0.0
+    # sandwich standard error: H = d²NLL/dσ², J = Σ_clusters (dNLL_g/dσ²)², var = J / H²
+    h = max(1e-3, 0.05 * s2)
+    lo = max(s2 - h, 0.0)
+    hi = lo + 2 * h
+    mid = 0.5 * (lo + hi)
+    n_lo, n_mid, n_hi = row_nll(lo), row_nll(mid), row_nll(hi)
+    H = float((n_hi.sum() - 2 * n_mid.sum() + n_lo.sum()) / h**2)
+    score = (n_hi - n_lo) / (2 * h)
+    g = np.arange(th.shape[0]) if groups is None else np.unique(np.asarray(groups).reshape(-1), return_inverse=True)[1]
+    J = float((np.bincount(g.reshape(-1), weights=score) ** 2).sum())
+    se = math.sqrt(J) / H if H > 0 else float("inf")
+    info = {"theta_jitter": s2, "se": se, "loglik_gain": nll0 - float(row_nll(s2).sum()) if s2 > 0 else 0.0,
+            "rows": int(th.shape[0]), "clusters": int(g.max() + 1)}
+    return s2, info
+
+
 # ------------------------------------------------------------------------------------------------
 # the run's belief over [θ, offset sums at x_1, ..., x_K] and its updates
 # ------------------------------------------------------------------------------------------------
@@ -639,7 +734,9 @@ class RunBelief:
     :func:`offset_nugget` (1e-6 of the offsets' mean variance there): it is part of the model, so
     the moments stay exact, and it bounds the condition number of :math:`K_{ss}` when the optimizer
     returns to near a visited action (without it, :math:`K_{ss}` reached a condition number of
-    1e11 in 16 steps of a run).
+    1e11 in 16 steps of a run). With the model's θ jitter :math:`\sigma_\varepsilon^2`
+    (:func:`estimate_theta_jitter`) the GP is evaluated at :math:`u = \theta + \varepsilon`, a fresh
+    ε per recording, independent of the state.
 
     Args:
         gp: the sensor model (its meta says whether to whiten and which noise model to use).
@@ -663,6 +760,7 @@ class RunBelief:
             self._cov_np = [comp.cov.numpy() for comp in self.comps]
             self._adjust_np = self._adjust.numpy()
             self._mplan = scalar_moments_plan(gp, 0)
+            self._jit = float(self.bias.theta_jitter)
             # every component's correlation as one mixture of SE terms: rho (K, C) = exp(-½ d² ⋅ ils2) @ mix
             ils2, mix = [], []
             for c, comp in enumerate(self.comps):
@@ -834,8 +932,11 @@ class RunBelief:
         m, P, X, k, grow = self._extend(x, in_place)
         sel = self.block_index(k)
         # f's moments under the θ marginal (numpy throughout: no tensors on the update's hot path)
-        f_mean, f_cov, f_cross = scalar_moments_np(self._mplan, float(m[0]), float(P[0, 0]), x)
-        C_sf = np.outer(P[:, 0], f_cross / P[0, 0])  # (n, E) Cov[state, f] by Gaussian conditioning on θ
+        # of its input u = θ + ε (ε the per-recording jitter, independent of the state): Var u = P_θθ + σ_ε²
+        var_u = float(P[0, 0]) + self._jit
+        f_mean, f_cov, f_cross = scalar_moments_np(self._mplan, float(m[0]), var_u, x)
+        # (n, E) Cov[state, f] by Gaussian conditioning on u (Cov[state, u] = Cov[state, θ])
+        C_sf = np.outer(P[:, 0], f_cross / var_u)
         PH = P[:, sel]  # (n, E) Cov[state, offset sum]
         Kbf = C_sf[sel]  # Cov[offset sum, f]
         S = f_cov + self._adjust_np + PH[sel] + Kbf + Kbf.T
@@ -909,8 +1010,11 @@ class BiasedInformationObjective:
 
     def __init__(self, run: RunBelief):
         st = run.state
-        self.partial = run.gp.partial_moments(st.mean[:1].clone(), st.cov[:1, :1].clone(), [0])
+        jit = run._jit
+        # the GP's input is u = θ + ε: its moments under Var u = Σ_θθ + σ_ε²
+        self.partial = run.gp.partial_moments(st.mean[:1].clone(), st.cov[:1, :1].clone() + jit, [0])
         self.var_t = st.cov[0, 0].clone()  # not a view: the filter's state buffer changes in place
+        self.shrink = float(self.var_t / (self.var_t + jit))  # Cov[θ, f] = Σ_θθ / Var u · Cov[u, f]
         self.comps = run.comps
         self.E = E = run.E
         self.K = K = run.num_blocks
@@ -941,8 +1045,8 @@ class BiasedInformationObjective:
             self.C_bb = Cbb.reshape(C * K, E * C * K * E)
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E)
-        C_tf = m.cross_cov[..., 0, :]  # (..., E)
+        m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E) = Cov[u, f]
+        C_tf = m.cross_cov[..., 0, :] * self.shrink  # (..., E) Cov[θ, f]
         # K(x, x) + the new action's nugget, OFFSET_NUGGET tr K(x, x) / E + NUGGET_FLOOR, folded into
         # the components' matrices (one product per component); each scale field looked up once
         vx = [None if comp.scale is None else comp.scale.at(x).clamp_min(0) for comp in self.comps]
