@@ -344,8 +344,16 @@ def test_benchmark_small(gp, tmp_path):
         i = np.unravel_index(np.argmax(MI), MI.shape)
         assert L["argmax"] == pytest.approx([float(F[i]), float(A[i])], rel=1e-12)
         assert L["max_mi"] >= L["median_mi"] > 0
-    # the active optimizer against the 201x201 grid (the benchmark's own check, spec target 99 %)
+        Lm = on_disk["landscape_model"][name]
+        _, _, MIm = V.landscape(gp, m, v, cfg.landscape_grid, noise_model=True)
+        assert Lm["max_mi"] == pytest.approx(float(MIm.max()), rel=1e-12)
+        assert Lm["median_mi"] == pytest.approx(float(np.median(MIm)), rel=1e-12)
+    # the active optimizer against the 201x201 grid of the loop's own objective (the benchmark's
+    # check, spec target 99 %), on the prior states and on replayed states of the active runs
+    rows = on_disk["speed"]["optimizer_vs_grid"]
     assert on_disk["speed"]["ours_ratio_min"] >= 0.99
+    assert [r["steps_replayed"] for r in rows[:2]] == [0, 0] and all(r["steps_replayed"] > 0 for r in rows[2:])
+    assert len(rows) == 2 + cfg.optimality_beliefs
     figs = on_disk["figures"]
     assert {"fig2_gp_slices", "fig4_variance", "fig4b_mse", "fig5_landscapes", "fig3_run"} <= set(figs)
     for f in figs.values():
@@ -400,3 +408,15 @@ def test_figures_label_every_axis(gp, tmp_path, monkeypatch):
             if label != "<colorbar>":
                 assert "[" in xlabel and "[" in ylabel, (xlabel, ylabel)
     assert any("[nats]" in ylabel for _, ylabel, _, _ in seen[4])
+
+
+def test_replayed_belief_is_the_runs_state():
+    """The benchmark's optimality check rebuilds a run's state from its recorded actions and
+    observations: it must be the state the run had (shipped model: offsets, jitter and all)."""
+    gp = V.load_sensor_model()
+    r = V.run_estimation(gp, 30.0, "active", 4, seed=3, time_cap_s=0.2)
+    for t in (1, 3):
+        rb = V._replayed_belief(gp, r, t)
+        assert float(rb.theta.mean[0]) == pytest.approx(r.steps[t - 1].mean, rel=1e-12, abs=1e-12)
+        assert float(rb.theta.cov[0, 0]) == pytest.approx(r.steps[t - 1].variance, rel=1e-12)
+        assert rb.num_blocks == len({(s.frequency_hz, s.angle_deg) for s in r.steps[:t]})

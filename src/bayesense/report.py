@@ -195,7 +195,10 @@ def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
         Section("Speed", table=(["quantity", "measured", "target"], speed_rows)),
         Section("Information landscapes",
                 table=(["belief", "max MI", "median MI", "max/median", "argmax (f Hz, φ deg)"],
-                       [[k, v["max_mi"], v["median_mi"], v["max_over_median"], v["argmax"]] for k, v in result["landscape"].items()])),
+                       [[f"{k} (GP, Fig. 5)", v["max_mi"], v["median_mi"], v["max_over_median"], v["argmax"]]
+                        for k, v in result["landscape"].items()]
+                       + [[f"{k} (estimator's first step, noise model)", v["max_mi"], v["median_mi"], v["max_over_median"],
+                           v["argmax"]] for k, v in result.get("landscape_model", {}).items()])),
         Section("Figures", images=[(captions.get(k, k), fig_dir / v) for k, v in figs.items()]),
     ]
     return write_report(out_dir, "bayesense — viscosity benchmark", sections, result["config"])

@@ -581,10 +581,15 @@ class BenchmarkConfig:
         return len(self.liquids) * sum(self.trials.values()) + 2 + self.optimality_beliefs
 
 
-def landscape(gp: GP, mean: float, var: float, n: int = 201, chunk: int = 4096):
-    """MI over an ``n × n`` grid of the action box: ``(F, A, MI)`` arrays of shape ``(n, n)``."""
+def landscape(gp: GP, mean: float, var: float, n: int = 201, chunk: int = 2048, noise_model: bool = False):
+    """MI over an ``n × n`` grid of the action box: ``(F, A, MI)`` arrays of shape ``(n, n)``.
+
+    ``noise_model=False``: the GP's I(θ; y | x) for the belief N(mean, var), as the paper's Fig. 5;
+    True: the estimator's first-step objective, with the model's noise model (offsets at their
+    prior, θ jitter) when it has one.
+    """
     box = model_box(gp)
-    obj = InformationObjective(gp, [mean], [[var]])
+    obj = RunBelief(gp, (mean, var)).objective() if noise_model else InformationObjective(gp, [mean], [[var]])
     grid = box.grid(n)
     with torch.no_grad():
         vals = torch.cat([obj(grid[i:i + chunk]) for i in range(0, grid.shape[0], chunk)])
@@ -614,6 +619,15 @@ def _botorch_peer(obj, box: ActionBox, time_cap_s: float, seed: int):
     t0 = time.perf_counter()
     x, v = optimize_acqf(_MI(obj), bounds=bounds, q=1, num_restarts=8, raw_samples=64, timeout_sec=time_cap_s)
     return {"ms": (time.perf_counter() - t0) * 1e3, "mi": float(v), "x": x.reshape(-1).tolist()}
+
+
+def _replayed_belief(gp: GP, run: RunResult, steps: int) -> RunBelief:
+    """A fresh belief fed the run's first ``steps`` (action, observation) pairs: the run's state then."""
+    rb = RunBelief(gp, run.prior)
+    for st in run.steps[:steps]:
+        rb.update(torch.tensor([st.frequency_hz, st.angle_deg], dtype=torch.float64),
+                  torch.as_tensor(st.observation, dtype=torch.float64))
+    return rb
 
 
 def _replay_update_ms(gp: GP, runs: list[RunResult], repeats: int = 3) -> float | None:
@@ -696,30 +710,43 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
     box = model_box(gp)
     land = {}
     land_arrays = {}
+    land_model = {}
     for name, (m, v) in {"broad": (1.5, 0.7), "narrow": (0.3, 0.2)}.items():
-        F, A, MI = landscape(gp, m, v, cfg.landscape_grid)
-        i = np.unravel_index(np.argmax(MI), MI.shape)
-        land[name] = {"belief": {"mean": m, "variance": v}, "max_mi": float(MI.max()),
-                      "median_mi": float(np.median(MI)), "argmax": [float(F[i]), float(A[i])],
-                      "max_over_median": float(MI.max() / max(np.median(MI), 1e-300))}
-        land_arrays[name] = (F, A, MI)
+        for out, noise_model in ((land, False), (land_model, True)):
+            F, A, MI = landscape(gp, m, v, cfg.landscape_grid, noise_model=noise_model)
+            i = np.unravel_index(np.argmax(MI), MI.shape)
+            out[name] = {"belief": {"mean": m, "variance": v}, "max_mi": float(MI.max()),
+                         "median_mi": float(np.median(MI)), "argmax": [float(F[i]), float(A[i])],
+                         "max_over_median": float(MI.max() / max(np.median(MI), 1e-300))}
+            if not noise_model:
+                land_arrays[name] = (F, A, MI)
         adv(1)
 
-    # optimality and speed of the active search vs a 201×201 grid and BoTorch, on the landscape
-    # beliefs plus beliefs visited by the active runs
-    beliefs = [(1.5, 0.7), (0.3, 0.2)]
-    visited = [(st.mean, st.variance) for r in runs.get("active", []) for st in r.steps[1:-1]]
+    # optimality and speed of the active search vs a 201×201 grid and BoTorch, on the objective the
+    # loop optimizes: the first step's (prior offsets only) for the landscape beliefs, and the
+    # states of active runs part-way (their recorded actions and observations replayed into a fresh
+    # belief, which rebuilds the state exactly), history and offsets included
+    states = [(f"prior {m}, {v}", 0, RunBelief(gp, (m, v))) for m, v in ((1.5, 0.7), (0.3, 0.2))]
+    visited = [(r, t) for r in runs.get("active", []) if all(st.observation is not None for st in r.steps)
+               for t in range(1, len(r.steps) - 1)]
     if visited:
         pick = np.linspace(0, len(visited) - 1, min(cfg.optimality_beliefs, len(visited))).astype(int)
-        beliefs += [visited[i] for i in pick]
+        for i in pick:
+            r, t = visited[i]
+            states.append((f"{r.liquid} seed {r.seed} after step {t}", t, _replayed_belief(gp, r, t)))  # type: ignore[attr-defined]
     opt_rows = []
     gen = torch.Generator().manual_seed(seed)
-    for j, (m, v) in enumerate(beliefs):
-        obj = InformationObjective(gp, [m], [[v]])
-        _, _, MI = landscape(gp, m, v, 201)
+    grid = box.grid(201)
+    for j, (label, t, rb) in enumerate(states):
+        obj = rb.objective()
+        with torch.no_grad():
+            grid_max = float(torch.cat([obj(grid[i:i + 2048]) for i in range(0, grid.shape[0], 2048)]).max())
         ours = [optimize_action(obj, box, time_cap_s=cfg.time_cap_s, generator=gen,
                                 grid_points=scoring_grid_for(gp, box)) for _ in range(3)]
-        row = {"belief": [m, v], "grid_max_mi": float(MI.max()),
+        th = rb.theta
+        row = {"state": label, "steps_replayed": t, "belief": [float(th.mean[0]), float(th.cov[0, 0])],
+               "visited_actions": rb.num_blocks,
+               "grid_max_mi": grid_max,
                "ours_ms": float(np.median([o.seconds * 1e3 for o in ours])),
                "ours_mi": float(np.median([o.value for o in ours]))}
         row["ours_ratio"] = row["ours_mi"] / row["grid_max_mi"]
@@ -752,6 +779,7 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
         "strategies": strategies,
         "steps_to_match": steps_to_match,
         "landscape": land,
+        "landscape_model": land_model,
         "speed": speed,
         "paper": {"mse_final": {"active": 0.48, "frequency": 0.52, "random": ">=0.72", "grid": ">=0.72"},
                   "steps_to_match": "7-10"},
@@ -785,14 +813,19 @@ def format_benchmark(result: dict):
     sp = result["speed"]
     lines = [t,
              f"steps_to_match: {result['steps_to_match']} (paper: 7-10)",
-             "landscape: " + ", ".join(f"{k} max/median={v['max_over_median']:.1f} argmax={v['argmax']}"
-                                       for k, v in result["landscape"].items()),
-             f"active select median {sp['active_select_ms_median']} ms; belief update median "
+             "landscape (GP, as Fig. 5): " + ", ".join(
+                 f"{k} max/median={v['max_over_median']:.1f} argmax=[{v['argmax'][0]:.3f}, {v['argmax'][1]:.2f}]"
+                 for k, v in result["landscape"].items()),
+             *(["landscape (the estimator's first-step objective, noise model included): " + ", ".join(
+                 f"{k} max/median={v['max_over_median']:.1f} argmax=[{v['argmax'][0]:.3f}, {v['argmax'][1]:.2f}]"
+                 for k, v in result["landscape_model"].items())] if result.get("landscape_model") else []),
+             f"active select median {sp['active_select_ms_median']:.1f} ms; belief update median "
              f"{sp['belief_update_ms_median']:.3f} ms in the loop"
              + (f", {sp['belief_update_ms_replay_median']:.3f} ms replayed alone"
                 if sp.get("belief_update_ms_replay_median") is not None else "")
              + f"; optimizer reaches {100 * sp['ours_ratio_min']:.2f}% (min) / "
-             f"{100 * sp['ours_ratio_median']:.2f}% (median) of the 201x201 grid max in {sp['ours_ms_median']:.1f} ms"]
+             f"{100 * sp['ours_ratio_median']:.2f}% (median) of the 201x201 grid max of the loop's objective "
+             f"in {sp['ours_ms_median']:.1f} ms"]
     if "botorch_ms_median" in sp:
         lines.append(f"BoTorch optimize_acqf (8 restarts, 64 raw samples, same cap): {sp['botorch_ms_median']:.0f} ms, "
                      f"{100 * sp['botorch_ratio_median']:.2f}% (median) / {100 * sp['botorch_ratio_min']:.2f}% (min) of grid max")
