@@ -363,7 +363,7 @@ def test_optimize_matches_torch_adam():
     """The written-out Adam equals torch.optim.Adam on the same starts (another implementation)."""
     f = bump((0.77, 7.3), (0.15, 15.0))
     n_iter = 4
-    res = optimize_action(f, BOX, time_cap_s=math.inf, max_iters=n_iter + 1, tol=0.0, n_starts=3)
+    res = optimize_action(f, BOX, time_cap_s=math.inf, max_iters=n_iter + 1, tol=0.0, n_starts=3, lr=0.03)
     cand = BOX.to_unit(BOX.grid(8))
     vals = f(BOX.from_unit(cand))
     u = cand[torch.topk(vals, 3).indices].clone().requires_grad_(True)

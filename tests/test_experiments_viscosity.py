@@ -28,6 +28,7 @@ import numpy as np
 import pytest
 import torch
 
+from bayesense.active.optimize import optimize_action, scoring_grid_for
 from bayesense.errors import ConfigError, DataFileError, ModelFileError, OutOfDomainError
 from bayesense.experiments import viscosity as V
 from bayesense.gaussian import Gaussian
@@ -420,3 +421,20 @@ def test_replayed_belief_is_the_runs_state():
         assert float(rb.theta.mean[0]) == pytest.approx(r.steps[t - 1].mean, rel=1e-12, abs=1e-12)
         assert float(rb.theta.cov[0, 0]) == pytest.approx(r.steps[t - 1].variance, rel=1e-12)
         assert rb.num_blocks == len({(s.frequency_hz, s.angle_deg) for s in r.steps[:t]})
+
+
+def test_optimizer_reaches_the_grid_maximum_on_the_shipped_models_first_step():
+    """The broad belief's first-step objective under the shipped noise model has its maximum on a
+    ridge ~0.01 Hz wide at −17° and a lower one at +8°. A search that stopped when its best start
+    stalled, with Adam steps of 0.03 in the unit box (0.024 Hz), ended on the lower one at 97.8 %
+    of the 201×201 grid maximum. It must reach 99 % (the spec's target) on both landscape beliefs."""
+    gp = V.load_sensor_model()
+    box = V.model_box(gp)
+    grid = box.grid(201)
+    for belief in ((1.5, 0.7), (0.3, 0.2)):
+        obj = V.RunBelief(gp, belief).objective()
+        with torch.no_grad():
+            gmax = float(torch.cat([obj(grid[i:i + 4096]) for i in range(0, grid.shape[0], 4096)]).max())
+        res = optimize_action(obj, box, time_cap_s=math.inf, generator=torch.Generator().manual_seed(0),
+                              grid_points=scoring_grid_for(gp, box))
+        assert res.value >= 0.99 * gmax, (belief, res.value / gmax)

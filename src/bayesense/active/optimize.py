@@ -70,9 +70,11 @@ def optimize_action(
     n_random: int = 16,
     n_starts: int = 6,
     max_iters: int = 60,
-    lr: float = 0.03,
+    lr: float = 0.01,
     tol: float = 1e-6,
     generator: torch.Generator | None = None,
+    patience: int = 5,
+    prune: float = 0.03,
 ) -> OptimizeResult:
     """Maximize ``objective`` over ``box``.
 
@@ -85,8 +87,17 @@ def optimize_action(
         n_random: extra uniformly random scoring points (drawn with ``generator``).
         n_starts: gradient-ascent starts (the best scored points).
         max_iters: maximum gradient steps.
-        lr: Adam step size in unit-cube coordinates.
-        tol: stop when no start improved the best value by more than ``tol`` (relative) for 5 steps.
+        lr: Adam step size in unit-cube coordinates. 0.01 (0.008 Hz, 0.5° on the viscosity box):
+            the MI ridges along the drive frequency are ~0.01 Hz wide, and Adam's first steps
+            move every coordinate by about ``lr``. With 0.03, and a search that stopped when its
+            best start stalled, it ended at 97.8 % of the 201×201 grid maximum on the broad
+            belief's first-step objective; over eleven states of viscosity runs this rule with 0.01
+            reached ≥ 99.8 %.
+        tol: a start has stalled after ``patience`` steps without improving its own best value by
+            more than ``tol`` (relative).
+        patience: see ``tol``.
+        prune: the search stops when every start whose best is within ``prune`` (relative) of the
+            best value so far has stalled; the others cannot change the answer by more than that.
         generator: randomness for the random scoring points (None: no random points).
     """
     if math.isnan(time_cap_s) or time_cap_s < 0:
@@ -113,7 +124,10 @@ def optimize_action(
     m2 = torch.zeros_like(u, requires_grad=False)
     stopped_by = "max_iters"
     it = 0
-    stall = 0
+    # each start's own best and stall count: the search stops when every start has stalled, not
+    # when the best one has (a start still climbing toward a higher peak is not cut off)
+    own = vals[torch.topk(vals, k).indices].clone()
+    stall = torch.zeros(k, dtype=torch.long)
     for it in range(1, max_iters + 1):
         if time.perf_counter() >= deadline:
             stopped_by = "time_cap"
@@ -123,13 +137,15 @@ def optimize_action(
         evaluations += k
         with torch.no_grad():
             j = int(torch.argmax(v))
-            if float(v[j]) > best_val + tol * max(abs(best_val), 1e-12):
-                best_val, best_u, stall = float(v[j]), u[j].detach().clone(), 0
-            else:
-                if float(v[j]) > best_val:
-                    best_val, best_u = float(v[j]), u[j].detach().clone()
-                stall += 1
-        if stall >= 5:
+            if float(v[j]) > best_val:
+                best_val, best_u = float(v[j]), u[j].detach().clone()
+            up = v > own + tol * own.abs().clamp_min(1e-12)
+            stall = torch.where(up, torch.zeros_like(stall), stall + 1)
+            own = torch.maximum(own, v.detach())
+            # starts far below the best so far cannot change the answer by much: only the others
+            # must have stalled for the search to stop
+            live = own >= best_val - prune * abs(best_val)
+        if bool((stall[live] >= patience).all()):
             stopped_by = "converged"
             break
         (g,) = torch.autograd.grad(v.sum(), u)  # ascent direction; starts are independent

@@ -1063,7 +1063,7 @@ class BiasedInformationObjective:
             P_tb = a @ self.C_tb  # (..., E)
             CK = a.shape[-1]
             T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)  # Σ_k a_k C[k, i, l, j]
-            P_bb = P_bb + (T * a[..., None, :, None]).sum(-2)
+            P_bb = P_bb + torch.einsum("...ilj,...l->...ij", T, a)
         else:
             P_tb = torch.zeros_like(C_tf)
         K = P_tb.unsqueeze(-1) * (C_tf / self.var_t).unsqueeze(-2)  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
