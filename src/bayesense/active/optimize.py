@@ -23,7 +23,7 @@ import torch
 from .box import ActionBox
 
 
-def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 3, max_points: int = 33,
+def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 6, max_points: int = 33,
                      per_lengthscale: float = 2.0) -> tuple[int, ...]:
     """Scoring-grid size per action dim: ``per_lengthscale`` points per GP lengthscale across the box.
 
@@ -31,7 +31,13 @@ def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 3, 
     cannot step over an informative region entirely; gradient ascent then refines the best ones.
     Two per lengthscale (the default) also separate neighbouring local maxima of the MI: on the
     viscosity benchmark beliefs one per lengthscale reached 98.2 % of the 201×201 grid maximum at
-    worst, two reached 99.5 %.
+    worst, two reached 99.5 %. At least ``min_points`` per dim: the information objective of a run
+    with a noise model varies over shorter action scales than the GP (its grasp offset decorrelates
+    over ~5°). With the 4 angles that the viscosity GP's 33° lengthscale gives, a late step of a
+    run whose maximum lay at the box's edge between two visited angles was found at 84 %. Over 21
+    states of viscosity runs, 6 angles (and ``lr`` 0.01 below) raised the median from 99.35 % to
+    99.99 % of the 201×201 grid maximum and the worst from 82 % to 89.6 % (a peak narrower than
+    the scoring grid's spacing), at 32 ms against 26 ms.
     """
     ls = gp.params.lengthscale
     dims = list(range(gp.input_dim - box.dim, gp.input_dim)) if action_dims is None else list(action_dims)
@@ -73,8 +79,6 @@ def optimize_action(
     lr: float = 0.01,
     tol: float = 1e-6,
     generator: torch.Generator | None = None,
-    patience: int = 5,
-    prune: float = 0.03,
 ) -> OptimizeResult:
     """Maximize ``objective`` over ``box``.
 
@@ -88,16 +92,11 @@ def optimize_action(
         n_starts: gradient-ascent starts (the best scored points).
         max_iters: maximum gradient steps.
         lr: Adam step size in unit-cube coordinates. 0.01 (0.008 Hz, 0.5° on the viscosity box):
-            the MI ridges along the drive frequency are ~0.01 Hz wide, and Adam's first steps
-            move every coordinate by about ``lr``. With 0.03, and a search that stopped when its
-            best start stalled, it ended at 97.8 % of the 201×201 grid maximum on the broad
-            belief's first-step objective; over eleven states of viscosity runs this rule with 0.01
-            reached ≥ 99.8 %.
-        tol: a start has stalled after ``patience`` steps without improving its own best value by
-            more than ``tol`` (relative).
-        patience: see ``tol``.
-        prune: the search stops when every start whose best is within ``prune`` (relative) of the
-            best value so far has stalled; the others cannot change the answer by more than that.
+            the MI ridges along the drive frequency are ~0.01 Hz wide and Adam's first steps move
+            every coordinate by about ``lr``; with 0.03 the start on the ridge of the broad belief's
+            first-step objective overshot it and the search ended at 97.8 % of the 201×201 grid
+            maximum.
+        tol: stop when no start improved the best value by more than ``tol`` (relative) for 5 steps.
         generator: randomness for the random scoring points (None: no random points).
     """
     if math.isnan(time_cap_s) or time_cap_s < 0:
@@ -124,10 +123,7 @@ def optimize_action(
     m2 = torch.zeros_like(u, requires_grad=False)
     stopped_by = "max_iters"
     it = 0
-    # each start's own best and stall count: the search stops when every start has stalled, not
-    # when the best one has (a start still climbing toward a higher peak is not cut off)
-    own = vals[torch.topk(vals, k).indices].clone()
-    stall = torch.zeros(k, dtype=torch.long)
+    stall = 0
     for it in range(1, max_iters + 1):
         if time.perf_counter() >= deadline:
             stopped_by = "time_cap"
@@ -137,15 +133,13 @@ def optimize_action(
         evaluations += k
         with torch.no_grad():
             j = int(torch.argmax(v))
-            if float(v[j]) > best_val:
-                best_val, best_u = float(v[j]), u[j].detach().clone()
-            up = v > own + tol * own.abs().clamp_min(1e-12)
-            stall = torch.where(up, torch.zeros_like(stall), stall + 1)
-            own = torch.maximum(own, v.detach())
-            # starts far below the best so far cannot change the answer by much: only the others
-            # must have stalled for the search to stop
-            live = own >= best_val - prune * abs(best_val)
-        if bool((stall[live] >= patience).all()):
+            if float(v[j]) > best_val + tol * max(abs(best_val), 1e-12):
+                best_val, best_u, stall = float(v[j]), u[j].detach().clone(), 0
+            else:
+                if float(v[j]) > best_val:
+                    best_val, best_u = float(v[j]), u[j].detach().clone()
+                stall += 1
+        if stall >= 5:
             stopped_by = "converged"
             break
         (g,) = torch.autograd.grad(v.sum(), u)  # ascent direction; starts are independent
