@@ -629,8 +629,9 @@ def estimate_theta_jitter(gp, bias: GraspBias, theta, actions, Y, groups=None, m
     ``[0, max_var]``. Rows of one grasp session share offsets, so this is a composite likelihood:
     its standard error is the sandwich form with the sessions (``groups``) as clusters.
 
-    The rows must be held out from the GP's fit (the model selection's validation sessions): in-
-    sample residuals are shrunk toward the GP's mean, and were calibrated along θ (≈ 0).
+    The rows must be held out from the GP's fit (the model selection's validation sessions):
+    in-sample residuals are shrunk toward the GP's mean (on the shipped model's training rows the
+    fit is 0, on its 39 held-out sessions 0.067 ± 0.059).
 
     Returns:
         ``(σ², info)``: info holds ``theta_jitter``, ``se`` (sandwich), ``loglik_gain`` (at σ²
