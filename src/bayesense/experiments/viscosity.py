@@ -581,6 +581,12 @@ class BenchmarkConfig:
         return len(self.liquids) * sum(self.trials.values()) + 2 + self.optimality_beliefs
 
 
+def _values_on(obj, points: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
+    """The objective at many actions, in chunks (bounded memory), without gradients."""
+    with torch.no_grad():
+        return torch.cat([obj(points[i:i + chunk]) for i in range(0, points.shape[0], chunk)])
+
+
 def landscape(gp: GP, mean: float, var: float, n: int = 201, chunk: int = 2048, noise_model: bool = False):
     """MI over an ``n × n`` grid of the action box: ``(F, A, MI)`` arrays of shape ``(n, n)``.
 
@@ -591,8 +597,7 @@ def landscape(gp: GP, mean: float, var: float, n: int = 201, chunk: int = 2048, 
     box = model_box(gp)
     obj = RunBelief(gp, (mean, var)).objective() if noise_model else InformationObjective(gp, [mean], [[var]])
     grid = box.grid(n)
-    with torch.no_grad():
-        vals = torch.cat([obj(grid[i:i + chunk]) for i in range(0, grid.shape[0], chunk)])
+    vals = _values_on(obj, grid, chunk)
     F = grid[:, 0].reshape(n, n).numpy()
     A = grid[:, 1].reshape(n, n).numpy()
     return F, A, vals.reshape(n, n).numpy()
@@ -739,8 +744,7 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
     grid = box.grid(201)
     for j, (label, t, rb) in enumerate(states):
         obj = rb.objective()
-        with torch.no_grad():
-            grid_max = float(torch.cat([obj(grid[i:i + 2048]) for i in range(0, grid.shape[0], 2048)]).max())
+        grid_max = float(_values_on(obj, grid).max())
         ours = [optimize_action(obj, box, time_cap_s=cfg.time_cap_s, generator=gen,
                                 grid_points=scoring_grid_for(gp, box)) for _ in range(3)]
         th = rb.theta
@@ -811,14 +815,16 @@ def format_benchmark(result: dict):
         t.add_row(s, str(r["trials"]), f"{r['mse_final']:.3f}", str(paper.get(s, "")),
                   f"{r['variance_per_step'][-1]:.4f}", f"{r['coverage_95']:.2f}", f"{r['select_ms_median']:.1f}")
     sp = result["speed"]
+
+    def land(d):
+        return ", ".join(f"{k} max/median={v['max_over_median']:.1f} argmax=[{v['argmax'][0]:.3f}, {v['argmax'][1]:.2f}]"
+                         for k, v in d.items())
+
     lines = [t,
              f"steps_to_match: {result['steps_to_match']} (paper: 7-10)",
-             "landscape (GP, as Fig. 5): " + ", ".join(
-                 f"{k} max/median={v['max_over_median']:.1f} argmax=[{v['argmax'][0]:.3f}, {v['argmax'][1]:.2f}]"
-                 for k, v in result["landscape"].items()),
-             *(["landscape (the estimator's first-step objective, noise model included): " + ", ".join(
-                 f"{k} max/median={v['max_over_median']:.1f} argmax=[{v['argmax'][0]:.3f}, {v['argmax'][1]:.2f}]"
-                 for k, v in result["landscape_model"].items())] if result.get("landscape_model") else []),
+             "landscape (GP, as Fig. 5): " + land(result["landscape"]),
+             *(["landscape (the estimator's first-step objective, noise model included): "
+                + land(result["landscape_model"])] if result.get("landscape_model") else []),
              f"active select median {sp['active_select_ms_median']:.1f} ms; belief update median "
              f"{sp['belief_update_ms_median']:.3f} ms in the loop"
              + (f", {sp['belief_update_ms_replay_median']:.3f} ms replayed alone"

@@ -1029,10 +1029,14 @@ class BiasedInformationObjective:
             self.sX = [torch.from_numpy(run._sv[:, c].copy()) for c in range(C)]  # sqrt v_c(X)
             # all in torch, whose thread setting the CLI pins: numpy's threaded BLAS stalled now and
             # then on these 220×220 products (up to 30 ms against a 0.3 ms median)
+            # from the filter's L^{-1} (K_ss = L L^T): K_ss^{-1} Σ_sθ = L^{-T} L^{-1} Σ_sθ and
+            # M = L^{-T} (L^{-1} Σ_ss L^{-T} - I) L^{-1}, without rebuilding or refactoring K_ss
             cov = st.cov
-            Kinv = torch.cholesky_inverse(torch.from_numpy(run._chol))  # K_ss^{-1} from its factor
-            u = Kinv @ cov[1:, 0]  # K_ss^{-1} Σ_sθ
-            M = Kinv @ (cov[1:, 1:] - torch.from_numpy(run.prior_offset_cov())) @ Kinv
+            Li = torch.from_numpy(run._linv)
+            u = Li.T @ (Li @ cov[1:, 0])  # K_ss^{-1} Σ_sθ
+            W = Li @ cov[1:, 1:] @ Li.T
+            W.diagonal().sub_(1.0)
+            M = Li.T @ W @ Li
             M4 = 0.5 * (M + M.T)
             U = u.reshape(K, E)
             Sig = [comp.cov for comp in self.comps]
