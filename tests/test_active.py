@@ -39,6 +39,7 @@ from bayesense.active import (
     make_strategy,
     optimize_action,
 )
+from bayesense.active.optimize import _start_indices
 from bayesense.errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 from bayesense.experiments.viscosity import BOX, FIRST_ACTION
 from bayesense.gaussian import Gaussian
@@ -456,3 +457,52 @@ def test_make_strategy_errors(gp):
     with pytest.raises(ConfigError, match="time_cap_s"):  # options of "active" are not silently ignored
         make_strategy("random", BOX, FIRST_ACTION, 20, time_cap_s=0.1)
     assert make_strategy("active", BOX, FIRST_ACTION, 5, gp=gp, time_cap_s=0.1).time_cap_s == 0.1
+
+
+def two_bumps(a, wa, b, wb, hb):
+    fa, fb = bump(a, wa), bump(b, wb)
+    return lambda x: torch.maximum(fa(x), hb * fb(x))
+
+
+def test_optimize_starts_at_each_local_maximum_of_the_grid():
+    """A broad bump of height 1 and a narrower one of height 1.3 whose grid points all score below
+    the broad bump's top grid points: the best-k scored points would all start on the broad bump
+    (checked below), the grid's local maxima start one on each, and the search ends on the higher."""
+    a, wa, b, wb, hb = (0.55, -5.0), (0.2, 20.0), (1.0, 18.0), (0.012, 3.0), 1.3
+    f = two_bumps(a, wa, b, wb, hb)
+    cand = BOX.grid(8)
+    vals = f(cand)
+    top = cand[torch.topk(vals, 2).indices]
+    assert all(float(bump(a, wa)(x)) > hb * float(bump(b, wb)(x)) for x in top)  # both on the broad bump
+    starts = _start_indices(vals, (8, 8), 64, 2)
+    assert any(hb * float(bump(b, wb)(cand[i])) > float(bump(a, wa)(cand[i])) for i in starts)
+    res = optimize_action(f, BOX, time_cap_s=math.inf, n_starts=2)
+    assert res.value >= 0.99 * hb
+
+
+def test_start_indices_rank_local_maxima_then_the_rest():
+    g = torch.tensor([[0.0, 1.0, 0.0, 0.0],
+                      [0.0, 0.9, 0.0, 0.5],
+                      [0.0, 0.0, 0.0, 0.0]], dtype=F64)
+    extra = torch.tensor([0.7, 2.0, 0.95], dtype=F64)  # 2 given candidates, then 1 random point
+    vals = torch.cat([g.reshape(-1), extra])
+    idx = _start_indices(vals, (3, 4), 12, 6, n_peak=14).tolist()
+    # peaks: the two grid local maxima (1.0 at 1, 0.5 at 7) and both candidates (2.0, 0.7);
+    # then the rest by value: the random 0.95 and the grid's 0.9 (at 5)
+    assert idx == [13, 1, 12, 7, 14, 5]
+
+
+def test_optimize_candidates_reach_a_peak_between_grid_points():
+    """A needle (0.004 Hz wide) beside a broad bump: the scoring grid and the search from it end on
+    the bump; a candidate action 0.003 Hz from the needle finds it."""
+    needle, wn = (0.963, -20.7), (0.004, 6.0)
+    f = two_bumps((0.5, 10.0), (0.15, 20.0), needle, wn, 1.2)
+    without = optimize_action(f, BOX, time_cap_s=math.inf)
+    assert without.value < 1.01
+    near = torch.tensor([[0.966, -19.0], [0.4, 24.0]], dtype=F64)
+    res = optimize_action(f, BOX, time_cap_s=math.inf, candidates=near)
+    assert res.value >= 0.99 * 1.2
+    assert abs(float(res.x[0]) - needle[0]) < 0.002
+    assert res.evaluations >= 64 + 2
+    with pytest.raises(ShapeError):
+        optimize_action(f, BOX, candidates=torch.zeros(3, 3, dtype=F64))

@@ -6,7 +6,8 @@ than the best starting point. Only action-dependent terms are recomputed inside 
 objective caches belief terms, see :class:`bayesense.active.mi.InformationObjective`).
 
 Procedure: (1) score a fixed coarse grid plus a few random points in one batch (no gradients);
-(2) take the best ``n_starts`` as starting points; (3) run Adam on all of them at once in the unit
+(2) take the grid's local maxima, best first, as starting points (then the best of the rest, up to
+``n_starts``); (3) run Adam on all of them at once in the unit
 cube, projecting back onto the box after every step; stop at convergence, ``max_iters`` or the
 time cap, whichever comes first.
 """
@@ -48,6 +49,35 @@ def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 6, 
     return tuple(out)
 
 
+def _start_indices(vals: torch.Tensor, grid_shape: tuple[int, ...], n_grid: int, k: int,
+                   n_peak: int | None = None) -> torch.Tensor:
+    """The ``k`` starting points: the scoring grid's local maxima, best first, then the best of the rest.
+
+    ``vals`` holds the grid's values first, then the given candidates (up to ``n_peak``, ranked
+    with the local maxima), then the random points (ranked with the rest).
+
+    A local maximum is a grid point at least as high as every neighbour of its 3×3(×…) block.
+    Taking the best ``k`` points instead put every start on the one or two highest ridges, which
+    the starts then climbed together, and missed a separate peak that was higher between grid
+    points: a late step of a viscosity run ended at 96 % of the 201×201 grid maximum from a box
+    corner while the maximum lay on a ridge whose grid points were all below the corner's value.
+    """
+    g = vals[:n_grid].reshape(grid_shape)
+    nb = g.clone()
+    for d in range(g.dim()):  # the 3^D-block maximum as D one-dimensional running maxima
+        if g.shape[d] > 1:
+            pad = torch.full_like(nb.narrow(d, 0, 1), -math.inf)
+            ext = torch.cat([pad, nb, pad], dim=d)
+            n = g.shape[d]
+            nb = torch.maximum(torch.maximum(ext.narrow(d, 0, n), ext.narrow(d, 1, n)), ext.narrow(d, 2, n))
+    is_peak = torch.zeros_like(vals, dtype=torch.bool)
+    is_peak[:n_grid] = (g >= nb).reshape(-1)
+    is_peak[n_grid:n_grid if n_peak is None else n_peak] = True
+    order = torch.argsort(vals, descending=True)
+    ranked = torch.cat([order[is_peak[order]], order[~is_peak[order]]])
+    return ranked[:k]
+
+
 @dataclass(frozen=True)
 class OptimizeResult:
     """Outcome of :func:`optimize_action`.
@@ -79,6 +109,7 @@ def optimize_action(
     lr: float = 0.01,
     tol: float = 1e-6,
     generator: torch.Generator | None = None,
+    candidates: torch.Tensor | None = None,
 ) -> OptimizeResult:
     """Maximize ``objective`` over ``box``.
 
@@ -98,6 +129,11 @@ def optimize_action(
             maximum.
         tol: stop when no start improved the best value by more than ``tol`` (relative) for 5 steps.
         generator: randomness for the random scoring points (None: no random points).
+        candidates: ``(M, Dx)`` further actions (model units, inside the box) scored with the
+            grid and ranked with its local maxima as starts. The active strategy passes the actions
+            a run has already visited (``objective.suggested_starts``): late in a run the most
+            informative action often lies within 0.01 Hz of one of them, where the grasp offset is
+            already known, on a peak narrower than the scoring grid's spacing.
     """
     if math.isnan(time_cap_s) or time_cap_s < 0:
         from ..errors import ConfigError
@@ -105,7 +141,15 @@ def optimize_action(
         raise ConfigError(f"time_cap_s must be a number of seconds >= 0 (inf: no cap), got {time_cap_s}")
     t0 = time.perf_counter()
     deadline = t0 + time_cap_s
-    cand = box.to_unit(box.grid(grid_points))
+    grid_shape = (grid_points,) * box.dim if isinstance(grid_points, int) else tuple(grid_points)
+    cand = box.to_unit(box.grid(grid_shape))
+    n_grid = cand.shape[0]
+    n_peak = n_grid
+    if candidates is not None and candidates.numel():
+        extra = box.validate(candidates, name="candidate action").reshape(-1, box.dim)
+        extra = box.to_unit(extra).clamp(0.0, 1.0)
+        cand = torch.cat([cand, extra])
+        n_peak += extra.shape[0]
     if generator is not None and n_random > 0:
         cand = torch.cat([cand, torch.rand(n_random, box.dim, generator=generator, dtype=torch.float64)])
     with torch.no_grad():
@@ -115,7 +159,7 @@ def optimize_action(
     best_val, best_u = float(vals[best_i]), cand[best_i].clone()
     start_value = best_val
     k = min(n_starts, cand.shape[0])
-    u = cand[torch.topk(vals, k).indices].clone().requires_grad_(True)
+    u = cand[_start_indices(vals, grid_shape, n_grid, k, n_peak)].clone().requires_grad_(True)
     # Adam (Kingma & Ba 2015, torch.optim.Adam's defaults) written out: the first construction of a
     # torch.optim optimizer in a process imports torch._dynamo (~1 s), which broke the time cap.
     b1, b2, eps = 0.9, 0.999, 1e-8

@@ -131,7 +131,8 @@ class ActiveStrategy(Strategy):
             objective = self.objective_factory(belief)
         else:
             objective = InformationObjective(self.gp, belief.mean, belief.cov)
-        opts = {"grid_points": scoring_grid_for(self.gp, self.box), **self.optimizer_options}
+        opts = {"grid_points": scoring_grid_for(self.gp, self.box),
+                "candidates": getattr(objective, "suggested_starts", None), **self.optimizer_options}
         res = optimize_action(objective, self.box, time_cap_s=self.time_cap_s, generator=generator, **opts)
         return Selection(res.x, (time.perf_counter() - t0) * 1e3, mi=res.value, detail=res)
 

@@ -746,7 +746,8 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
         obj = rb.objective()
         grid_max = float(_values_on(obj, grid).max())
         ours = [optimize_action(obj, box, time_cap_s=cfg.time_cap_s, generator=gen,
-                                grid_points=scoring_grid_for(gp, box)) for _ in range(3)]
+                                grid_points=scoring_grid_for(gp, box),
+                                candidates=getattr(obj, "suggested_starts", None)) for _ in range(3)]
         th = rb.theta
         row = {"state": label, "steps_replayed": t, "belief": [float(th.mean[0]), float(th.cov[0, 0])],
                "visited_actions": rb.num_blocks,

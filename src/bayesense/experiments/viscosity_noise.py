@@ -1049,6 +1049,12 @@ class BiasedInformationObjective:
                     Cbb[c, :, :, d] = (left @ Sig[d]).reshape(K, E, K, E)
             self.C_bb = Cbb.reshape(C * K, E * C * K * E)
 
+    @property
+    def suggested_starts(self) -> torch.Tensor:
+        """The visited actions, as extra starting candidates for the action search (see
+        :func:`bayesense.active.optimize_action`'s ``candidates``)."""
+        return self.actions
+
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
         m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E) = Cov[u, f]
         C_tf = m.cross_cov[..., 0, :] * self.shrink  # (..., E) Cov[θ, f]
