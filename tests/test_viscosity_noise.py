@@ -431,6 +431,23 @@ def test_theta_jitter_is_recovered_by_maximum_likelihood(s2):
     assert (info["loglik_gain"] > 0) == (est > 0)
 
 
+def test_theta_jitter_without_the_discrepancy_for_trained_liquids():
+    """Rows of a *trained* liquid carry no discrepancy offset: drawn without it, the fit with
+    ``discrepancy=False`` recovers the jitter (within 3 s.e.) and equals the fit under a noise model
+    that has no discrepancy; counting the discrepancy explains part of the variance twice and
+    biases the jitter low."""
+    import dataclasses
+
+    gp = _toy_biased_gp("grasp+discrepancy")
+    bias = RunBelief(gp, (1.5, 1.0)).bias
+    no_disc = dataclasses.replace(bias, disc_cov=None, disc_scale=None)
+    th, acts, y = _jittered_rows(gp, no_disc, 0.04, 1500, torch.Generator().manual_seed(32))
+    est, info = estimate_theta_jitter(gp, bias, th, acts, y, discrepancy=False)
+    assert abs(est - 0.04) <= 3 * info["se"] and info["se"] < 0.02, (est, info)
+    assert est == estimate_theta_jitter(gp, no_disc, th, acts, y)[0]
+    assert estimate_theta_jitter(gp, bias, th, acts, y)[0] < est
+
+
 def test_theta_jitter_bad_input():
     gp = _toy_biased_gp("grasp+discrepancy")
     bias = RunBelief(gp, (1.5, 1.0)).bias
@@ -459,3 +476,74 @@ def test_theta_jitter_in_the_model_file(biased_gp):
     for bad in (-0.01, float("nan"), "x"):
         with pytest.raises(ModelFileError):
             GraspBias.from_meta({**meta, "theta_jitter": bad}, E)
+
+
+def _theta_scale_data(rng, kappa_true, along_d: float, n_act=500, reps=4, E=3):
+    """Two left-out liquids; at each action a persistent offset (shared by the sessions of that
+    liquid) of covariance kappa_true Σ_d + along_d d dᵀ/|d|², plus white noise of covariance S0."""
+    Sd = np.array([[2.4, 0.5, 0.0], [0.5, 0.3, -0.1], [0.0, -0.1, 0.3]])  # mean diagonal 1
+    acts = np.column_stack([rng.uniform(LO[0], HI[0], n_act), rng.uniform(LO[1], HI[1], n_act)])
+    R, D, A, G, L = [], [], [], [], []
+    for liquid in range(2):
+        d = rng.standard_normal((n_act, E)) + np.array([1.0, -0.5, 0.2])  # dμ/dθ per action
+        for k in range(n_act):
+            u = d[k] / np.linalg.norm(d[k])
+            C = kappa_true * Sd + along_d * np.outer(u, u)
+            b = np.linalg.cholesky(C) @ rng.standard_normal(E)
+            for s in range(reps):
+                R.append(b)  # the white noise (covariance S0) is added below
+                D.append(d[k])
+                A.append(acts[k])
+                G.append(100 * liquid + s)
+                L.append(liquid)
+    field = ScaleField(torch.tensor([LO[0], HI[0]], dtype=F64), torch.tensor([LO[1], HI[1]], dtype=F64),
+                       torch.ones(2, 2, dtype=F64))
+    S0 = np.diag([0.2, 2.0, 1.0])
+    R = [r + np.sqrt(np.diag(S0)) * rng.standard_normal(E) for r in R]
+    return (np.array(R), np.array(D), np.array(A), np.array(G), np.array(L), S0,
+            np.zeros(len(R)), Sd, field)
+
+
+@pytest.mark.parametrize(("kappa_true", "along_d"), [(1.0, 0.0), (2.5, 0.0), (1.0, 2.0)])
+def test_discrepancy_theta_scale_is_the_projected_moment(kappa_true, along_d):
+    """Method of moments along the θ direction: the discrepancy scaled by κ matches the persistent
+    offset's variance along ĝ = S⁻¹d/√(dᵀS⁻¹d) on average over the pairs. With the offset exactly
+    κ Σ_d, κ is recovered; with extra variance only along d, κ grows by what that adds along ĝ.
+    Tolerance: 4 s.e. from 8 independent replications."""
+    from bayesense.experiments.viscosity_noise import estimate_discrepancy_theta_scale
+
+    ks, expected = [], []
+    for rep in range(8):
+        args = _theta_scale_data(np.random.default_rng(100 + rep), kappa_true, along_d)
+        R, D, A, G, L, S0, lat, Sd, field = args
+        k, info = estimate_discrepancy_theta_scale(R, D, A, G, L, S0, lat, Sd, field)
+        assert info["pairs"] == 2 * 500 * 6
+        ks.append(k)
+        # the expected value: the pair-weighted ratio of ĝᵀ(κΣ_d + a u uᵀ)ĝ to ĝᵀΣ_dĝ
+        S = S0 + Sd
+        q = np.linalg.solve(S, D.T).T
+        gh = q / np.sqrt((q * D).sum(1))[:, None]
+        u = D / np.linalg.norm(D, axis=1)[:, None]
+        num = kappa_true * np.einsum("ne,ef,nf->n", gh, Sd, gh) + along_d * (gh * u).sum(1) ** 2
+        den = np.einsum("ne,ef,nf->n", gh, Sd, gh)
+        expected.append(num.sum() / den.sum())
+    ks = np.array(ks)
+    se = ks.std(ddof=1) / np.sqrt(len(ks))
+    assert abs(ks.mean() - np.mean(expected)) <= 4 * se + 1e-12
+    if along_d == 0.0:
+        assert np.mean(expected) == pytest.approx(kappa_true)
+    else:
+        assert np.mean(expected) > kappa_true + 0.5  # the θ direction carries more than Σ_d says
+
+
+def test_discrepancy_theta_scale_bad_input():
+    from bayesense.errors import InsufficientDataError
+    from bayesense.experiments.viscosity_noise import estimate_discrepancy_theta_scale
+
+    R, D, A, G, L, S0, lat, Sd, field = _theta_scale_data(np.random.default_rng(0), 1.0, 0.0, n_act=5)
+    with pytest.raises(ShapeError):
+        estimate_discrepancy_theta_scale(R, D[:, :2], A, G, L, S0, lat, Sd, field)
+    with pytest.raises(ShapeError):
+        estimate_discrepancy_theta_scale(R, D, A[:-1], G, L, S0, lat, Sd, field)
+    with pytest.raises(InsufficientDataError):  # every recording from one session: no pairs
+        estimate_discrepancy_theta_scale(R, D, A, np.zeros_like(G), L, S0, lat, Sd, field)

@@ -110,6 +110,7 @@ def optimize_action(
     tol: float = 1e-6,
     generator: torch.Generator | None = None,
     candidates: torch.Tensor | None = None,
+    patience: int = 5,
 ) -> OptimizeResult:
     """Maximize ``objective`` over ``box``.
 
@@ -127,7 +128,8 @@ def optimize_action(
             every coordinate by about ``lr``; with 0.03 the start on the ridge of the broad belief's
             first-step objective overshot it and the search ended at 97.8 % of the 201×201 grid
             maximum.
-        tol: stop when no start improved the best value by more than ``tol`` (relative) for 5 steps.
+        tol, patience: stop when no start improved the best value by more than ``tol`` (relative)
+            for ``patience`` steps.
         generator: randomness for the random scoring points (None: no random points).
         candidates: ``(M, Dx)`` further actions (model units, inside the box) scored with the
             grid and ranked with its local maxima as starts. The active strategy passes the actions
@@ -177,13 +179,10 @@ def optimize_action(
         evaluations += k
         with torch.no_grad():
             j = int(torch.argmax(v))
-            if float(v[j]) > best_val + tol * max(abs(best_val), 1e-12):
-                best_val, best_u, stall = float(v[j]), u[j].detach().clone(), 0
-            else:
-                if float(v[j]) > best_val:
-                    best_val, best_u = float(v[j]), u[j].detach().clone()
-                stall += 1
-        if stall >= 5:
+            stall = 0 if float(v[j]) > best_val + tol * max(abs(best_val), 1e-12) else stall + 1
+            if float(v[j]) > best_val:
+                best_val, best_u = float(v[j]), u[j].detach().clone()
+        if stall >= patience:
             stopped_by = "converged"
             break
         (g,) = torch.autograd.grad(v.sum(), u)  # ascent direction; starts are independent

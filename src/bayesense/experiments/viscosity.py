@@ -36,6 +36,7 @@ from .viscosity_noise import (
     NoiseWhitening,
     RunBelief,
     estimate_discrepancy,
+    estimate_discrepancy_theta_scale,
     estimate_grasp_bias,
     estimate_theta_jitter,
     estimate_whitening,
@@ -203,7 +204,7 @@ def train_sensor_model(
         gtrain = np.asarray(groups)[~vmask.numpy()]
         fit, bias_info = estimate_grasp_bias(resid, Xt[:, 1:].numpy(), gtrain, float(gp.params.noise_var), seed=seed)
         if discrepancy:
-            disc = _discrepancy(gp, Xt, Yt, gtrain, seed)
+            disc = _discrepancy(gp, Xt, Yt, gtrain, seed, noise_cov=fit.noise_cov.numpy())
             if disc is not None:
                 Sd, lsd, field, bias_info["discrepancy"] = disc
                 dinfo = bias_info["discrepancy"]
@@ -212,9 +213,10 @@ def train_sensor_model(
                                           disc_long_lengthscale=tuple(dinfo["long_lengthscale"]))
         if theta_jitter and nv >= 2:
             # on the held-out sessions (they took part only in early stopping and the FITC/VFE
-            # choice): in-sample residuals are shrunk toward the GP's mean
+            # choice): in-sample residuals are shrunk toward the GP's mean. They are sessions of
+            # the training liquids, so without the unseen-liquid discrepancy
             s2, bias_info["theta_jitter"] = estimate_theta_jitter(
-                gp, fit, Xv[:, 0], Xv[:, 1:], Yv, np.asarray(groups)[vmask.numpy()])
+                gp, fit, Xv[:, 0], Xv[:, 1:], Yv, np.asarray(groups)[vmask.numpy()], discrepancy=False)
             fit = dataclasses.replace(fit, theta_jitter=s2)
         bias_meta = fit.to_meta()
     gp.meta = {
@@ -240,7 +242,8 @@ def train_sensor_model(
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
 
 
-def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, folds: str = "all"):
+def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, folds: str = "all",
+                 noise_cov=None):
     """Leave-one-liquid-out residuals → the model-discrepancy offset.
 
     Each training level (``folds="all"``; ``"interior"``: only the inner ones) is predicted by the
@@ -256,6 +259,11 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, fo
     (a glycerol–water mix, 1060–1250 kg/m³) is off the model's liquid line, much as an
     extrapolation is. With the interior fold only (motor oil), the variance was ~2.3× smaller
     and the estimator overconfident on such mixes (95 % coverage 0.50 over 2–600 cSt).
+
+    With ``noise_cov`` (the fitted observation noise, white and grasp parts) the variance field is
+    then rescaled so that the discrepancy matches the same residuals along the direction the
+    estimator reads θ from (:func:`.viscosity_noise.estimate_discrepancy_theta_scale`; each fold
+    model's ∂μ/∂θ at its left-out rows); ``info["theta_scale"]`` records the fit.
     """
     from ..models.gp import build_params
 
@@ -265,20 +273,33 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, fo
         return None
     if folds not in ("all", "interior"):
         raise ConfigError(f"folds must be 'all' or 'interior'; got {folds!r}")
-    R, A, G, L = [], [], [], []
+    R, A, G, L, D, V = [], [], [], [], [], []
     for lv in (levels if folds == "all" else levels[1:-1]):
         m = np.abs(th - lv) < 1e-8
         p = build_params(X[~m], Y[~m], gp.hyper, kind=gp.kind,
                          inducing=gp.params.support if gp.kind != "exact" else None)
-        with torch.no_grad():
-            mu, _ = GP(p, gp.hyper, meta={}).predict(X[m])
-        R.append((Y[m] - mu).numpy())
+        fold = GP(p, gp.hyper, meta={})
+        Xm = X[m].clone().requires_grad_(noise_cov is not None)
+        mu, var = fold.predict(Xm, include_noise=False)
+        if noise_cov is not None:  # the fold model's dμ/dθ at its left-out rows, one output at a time
+            D.append(np.stack([torch.autograd.grad(mu[:, e].sum(), Xm, retain_graph=e + 1 < mu.shape[1])[0][:, 0].numpy()
+                               for e in range(mu.shape[1])], 1))
+            V.append(var.detach().mean(1).numpy())
+        R.append((Y[m] - mu.detach()).numpy())
         A.append(X[m, 1:].numpy())
         G.append(np.asarray(groups)[m])
         L.append(np.full(int(m.sum()), lv))
     ls = [float(v) for v in gp.params.lengthscale[1:]]
-    return estimate_discrepancy(np.vstack(R), np.vstack(A), np.concatenate(G), BOX.lower, BOX.upper, ls,
-                                strata=np.concatenate(L), seed=seed)
+    R, A, G, L = np.vstack(R), np.vstack(A), np.concatenate(G), np.concatenate(L)
+    out = estimate_discrepancy(R, A, G, BOX.lower, BOX.upper, ls, strata=L, seed=seed)
+    if out is None or noise_cov is None:
+        return out
+    Sd, lsd, field, info = out
+    kappa, info["theta_scale"] = estimate_discrepancy_theta_scale(R, np.vstack(D), A, G, L, noise_cov,
+                                                                  np.concatenate(V), Sd, field)
+    field = dataclasses.replace(field, var=field.var * kappa)
+    info["var_mean"], info["var_max"] = float(field.var.mean()), float(field.var.max())
+    return Sd, lsd, field, info
 
 
 def model_observation(gp: GP, features, action=None) -> torch.Tensor:

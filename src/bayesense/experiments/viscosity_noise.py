@@ -78,7 +78,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..errors import ConfigError, ModelFileError, NonFiniteError, ShapeError
+from ..errors import ConfigError, InsufficientDataError, ModelFileError, NonFiniteError, ShapeError
 from ..gaussian import Gaussian, cholesky
 from ..models.moments import scalar_moments_np, scalar_moments_plan
 
@@ -609,7 +609,88 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
     return torch.tensor(Sd, dtype=F64), (float(lengthscale[0]), float(lengthscale[1])), field, info
 
 
-def estimate_theta_jitter(gp, bias: GraspBias, theta, actions, Y, groups=None, max_var: float = 1.0) -> tuple[float, dict]:
+def estimate_discrepancy_theta_scale(residuals, theta_grad, actions, groups, strata, noise_cov, latent_var,
+                                     disc_cov, field: ScaleField) -> tuple[float, dict]:
+    r"""The discrepancy's scale along the direction the estimator reads θ from (method of moments).
+
+    :func:`estimate_discrepancy` sizes the discrepancy from residual products averaged over all E
+    outputs, and shapes it across outputs by their mean outer product :math:`\Sigma_d`. The
+    estimator reads θ from one direction per action, that of :math:`d = \partial\mu/\partial\theta`
+    weighted by the observation covariance :math:`S`: :math:`\hat g = S^{-1} d / \sqrt{d^\top
+    S^{-1} d}`, whose residual :math:`z = \hat g^\top r` carries all the information about θ that
+    one recording has. If the model's error at an unseen liquid lies along that direction more than
+    the pooled :math:`\Sigma_d` says, the runs' intervals are too narrow however well the other
+    directions fit. So the scale :math:`\kappa` of the discrepancy field is set by matching the
+    products of :math:`z` over pairs of recordings of the same action from different sessions of
+    the same left-out liquid (what persists for that liquid, as in :func:`estimate_discrepancy`)
+    to what the discrepancy implies for them:
+
+    .. math::
+        \kappa = \frac{\sum_{ij} z_i z_j}{\sum_{ij} v(x_i)\, \hat g_i^\top \Sigma_d \hat g_j}.
+
+    Args:
+        residuals: ``(N, E)`` leave-one-liquid-out residuals (the left-out liquid against the
+            model conditioned on the others). theta_grad: ``(N, E)`` that fold model's
+            :math:`\partial\mu/\partial\theta` at each row. actions: ``(N, 2)``. groups: ``(N,)``
+            grasp sessions. strata: ``(N,)`` the left-out liquid of each row.
+        noise_cov: ``(E, E)`` the observation noise (white and grasp parts). latent_var: ``(N,)``
+            the fold model's latent variance at each row (added to the diagonal).
+        disc_cov, field: the discrepancy's :math:`\Sigma_d` and variance field :math:`v(x)`.
+
+    Returns:
+        ``(kappa, info)``: ``info`` has the pair count, the summed measured and implied products,
+        and the same per stratum.
+    """
+    R = np.asarray(residuals, float)
+    D = np.asarray(theta_grad, float)
+    A = np.asarray(actions, float).reshape(-1, 2)
+    g = np.asarray(groups).reshape(-1)
+    st = np.asarray(strata).reshape(-1)
+    N, E = R.shape
+    if D.shape != (N, E) or A.shape[0] != N or g.shape[0] != N or st.shape[0] != N:
+        raise ShapeError(f"residuals {R.shape}, theta_grad {D.shape}, actions {A.shape}, groups {g.shape} and "
+                         f"strata {st.shape} must have the same rows (and residuals and theta_grad E columns)")
+    Sd = np.asarray(disc_cov, float)
+    v = field.at(torch.as_tensor(A, dtype=F64)).clamp_min(0).numpy()
+    S = np.asarray(noise_cov, float)[None] + v[:, None, None] * Sd[None]
+    S[:, np.arange(E), np.arange(E)] += np.asarray(latent_var, float).reshape(N, 1)
+    q = np.linalg.solve(S, D[..., None])[..., 0]  # S^{-1} d
+    info_theta = np.einsum("ne,ne->n", q, D)
+    ghat = q / np.sqrt(np.maximum(info_theta, 1e-300))[:, None]
+    z = np.einsum("ne,ne->n", ghat, R)
+    _, lab = np.unique(st, return_inverse=True)
+    key = np.column_stack([np.round(A * 1e6).astype(np.int64), lab.reshape(-1)])
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    meas, impl = np.zeros(lab.max() + 1), np.zeros(lab.max() + 1)
+    npairs = 0
+    order = np.argsort(inv, kind="stable")
+    gs = inv[order]
+    starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
+    for s0, e0 in zip(starts, np.r_[starts[1:], gs.size], strict=True):
+        rows = order[s0:e0]
+        if rows.size < 2:
+            continue
+        i, j = np.triu_indices(rows.size, 1)
+        ok = g[rows[i]] != g[rows[j]]
+        i, j = rows[i[ok]], rows[j[ok]]
+        if i.size == 0:
+            continue
+        k = lab[i[0]]
+        meas[k] += float(z[i] @ z[j])
+        impl[k] += float(v[i] @ np.einsum("ne,ef,nf->n", ghat[i], Sd, ghat[j]))
+        npairs += int(i.size)
+    if npairs == 0 or impl.sum() <= 0:
+        raise InsufficientDataError("no pairs of recordings of the same action from different sessions of a left-out "
+                        "liquid: the discrepancy's scale along θ cannot be measured")
+    kappa = max(float(meas.sum() / impl.sum()), 0.0)
+    info = {"kappa": kappa, "pairs": npairs, "measured": float(meas.sum()), "implied": float(impl.sum()),
+            "per_stratum_measured": meas.tolist(), "per_stratum_implied": impl.tolist()}
+    return kappa, info
+
+
+def estimate_theta_jitter(gp, bias: GraspBias, theta, actions, Y, groups=None, max_var: float = 1.0,
+                          discrepancy: bool = True) -> tuple[float, dict]:
     r"""The variance :math:`\sigma_\varepsilon^2` of a per-recording perturbation of θ, by maximum likelihood on held-out rows.
 
     The sensor model with it is :math:`y' = f(\theta + \varepsilon, x) + s(x) + w`,
@@ -624,14 +705,19 @@ def estimate_theta_jitter(gp, bias: GraspBias, theta, actions, Y, groups=None, m
     Each row ``k`` (known θ_k and action x_k, whitened features y_k) has, under the model, the
     marginal :math:`\mathcal N(E[f(\theta_k + \varepsilon, x_k)],\ \mathrm{Cov}[f] + \Sigma_w +
     \Sigma_b + v_d(x_k)\Sigma_d)` (the GP's exact uncertain-input moments, the white noise, the
-    grasp offset and the discrepancy offset at that action, as the filter sees a first step);
+    grasp offset and, with ``discrepancy``, the discrepancy offset at that action, as the filter
+    sees a first step);
     :math:`\sigma_\varepsilon^2` maximizes the sum of these log-densities over the rows, on
     ``[0, max_var]``. Rows of one grasp session share offsets, so this is a composite likelihood:
     its standard error is the sandwich form with the sessions (``groups``) as clusters.
 
     The rows must be held out from the GP's fit (the model selection's validation sessions):
-    in-sample residuals are shrunk toward the GP's mean (on the shipped model's training rows the
-    fit is 0, on its 39 held-out sessions 0.067 ± 0.059).
+    in-sample residuals are shrunk toward the GP's mean. When they are fresh sessions of the
+    *training* liquids, pass ``discrepancy=False``: the discrepancy offset is the model's error at
+    a liquid it was not trained on (:func:`estimate_discrepancy`), which these rows do not have;
+    counting it would explain part of their variance twice. On the shipped model's 39 held-out
+    sessions: 0.30 ± 0.07 without it (a log-likelihood gain of 96 nats over 0), 0 with it (after
+    :func:`estimate_discrepancy_theta_scale`).
 
     Returns:
         ``(σ², info)``: info holds ``theta_jitter``, ``se`` (sandwich), ``loglik_gain`` (at σ²
@@ -654,7 +740,8 @@ def estimate_theta_jitter(gp, bias: GraspBias, theta, actions, Y, groups=None, m
     E = plan.E
     base = (bias.white_cov - plan.nv * torch.eye(E, dtype=F64)).numpy()
     At = torch.from_numpy(A)
-    offs = sum(comp.var_at(At).numpy()[:, None, None] * comp.cov.numpy()[None] for comp in bias.components)
+    comps = bias.components if discrepancy else bias.components[:1]  # [grasp, discrepancy]
+    offs = sum(comp.var_at(At).numpy()[:, None, None] * comp.cov.numpy()[None] for comp in comps)
     fixed = base[None] + offs  # (N, E, E): everything but f's moments
     resid0 = Yn - plan.mean_const_np
 
