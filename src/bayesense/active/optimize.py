@@ -24,8 +24,8 @@ import torch
 from .box import ActionBox
 
 
-def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 6, max_points: int = 33,
-                     per_lengthscale: float = 2.0) -> tuple[int, ...]:
+def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 11, max_points: int = 41,
+                     per_lengthscale: float = 2.5) -> tuple[int, ...]:
     """Scoring-grid size per action dim: ``per_lengthscale`` points per GP lengthscale across the box.
 
     An SE-kernel GP cannot vary much within a lengthscale, so a grid with one point per lengthscale
@@ -39,6 +39,12 @@ def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 6, 
     states of viscosity runs, 6 angles (and ``lr`` 0.01 below) raised the median from 99.35 % to
     99.99 % of the 201×201 grid maximum and the worst from 82 % to 89.6 % (a peak narrower than
     the scoring grid's spacing), at 32 ms against 26 ms.
+
+    The defaults (2.5 per lengthscale, 11 to 41 points: 41 frequencies × 11 angles on the
+    viscosity box, 0.02 Hz × 5° apart) follow the model with the θ-scaled discrepancy and the
+    fitted θ jitter, whose late-run objectives have several peaks within 5 % of each other,
+    ~0.01 Hz wide and ~10° long: on 16 states of four runs, 33 × 6 found 95.4 % at worst, 41 × 11
+    99.84 % (and 99.66 % against 99.37 % on 21 further states) for ~6 ms more per selection.
     """
     ls = gp.params.lengthscale
     dims = list(range(gp.input_dim - box.dim, gp.input_dim)) if action_dims is None else list(action_dims)
