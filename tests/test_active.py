@@ -506,3 +506,13 @@ def test_optimize_candidates_reach_a_peak_between_grid_points():
     assert res.evaluations >= 64 + 2
     with pytest.raises(ShapeError):
         optimize_action(f, BOX, candidates=torch.zeros(3, 3, dtype=F64))
+
+
+def test_start_indices_skip_duplicate_points():
+    """A visited action at a grid point (a box corner) is one start, not two."""
+    grid = BOX.grid((3, 3))
+    cand = torch.cat([grid, grid[-1:]])  # the last grid point again, as a given candidate
+    vals = -((cand - torch.tensor([1.1, 25.0], dtype=F64)) / torch.tensor([0.8, 50.0], dtype=F64)).pow(2).sum(1)
+    idx = _start_indices(vals, (3, 3), 9, 3, n_peak=10, points=cand).tolist()
+    assert len(idx) == 3 and len({tuple(cand[i].tolist()) for i in idx}) == 3
+    assert _start_indices(vals, (3, 3), 9, 3, n_peak=10).tolist()[:2] in ([8, 9], [9, 8])  # without points: both

@@ -56,11 +56,12 @@ def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 11,
 
 
 def _start_indices(vals: torch.Tensor, grid_shape: tuple[int, ...], n_grid: int, k: int,
-                   n_peak: int | None = None) -> torch.Tensor:
+                   n_peak: int | None = None, points: torch.Tensor | None = None) -> torch.Tensor:
     """The ``k`` starting points: the scoring grid's local maxima, best first, then the best of the rest.
 
     ``vals`` holds the grid's values first, then the given candidates (up to ``n_peak``, ranked
-    with the local maxima), then the random points (ranked with the rest).
+    with the local maxima), then the random points (ranked with the rest). With ``points`` (the
+    candidates' coordinates) a point equal to one already chosen is skipped.
 
     A local maximum is a grid point at least as high as every neighbour of its 3×3(×…) block.
     Taking the best ``k`` points instead put every start on the one or two highest ridges, which
@@ -81,7 +82,16 @@ def _start_indices(vals: torch.Tensor, grid_shape: tuple[int, ...], n_grid: int,
     is_peak[n_grid:n_grid if n_peak is None else n_peak] = True
     order = torch.argsort(vals, descending=True)
     ranked = torch.cat([order[is_peak[order]], order[~is_peak[order]]])
-    return ranked[:k]
+    if points is None:
+        return ranked[:k]
+    # distinct starts only: a visited action can coincide with a grid point (a box corner)
+    out: list[int] = []
+    for i in ranked.tolist():
+        if all(float((points[i] - points[j]).abs().max()) > 1e-9 for j in out):
+            out.append(i)
+            if len(out) == k:
+                break
+    return torch.tensor(out, dtype=torch.long)
 
 
 @dataclass(frozen=True)
@@ -167,7 +177,7 @@ def optimize_action(
     best_val, best_u = float(vals[best_i]), cand[best_i].clone()
     start_value = best_val
     k = min(n_starts, cand.shape[0])
-    u = cand[_start_indices(vals, grid_shape, n_grid, k, n_peak)].clone().requires_grad_(True)
+    u = cand[_start_indices(vals, grid_shape, n_grid, k, n_peak, cand)].clone().requires_grad_(True)
     # Adam (Kingma & Ba 2015, torch.optim.Adam's defaults) written out: the first construction of a
     # torch.optim optimizer in a process imports torch._dynamo (~1 s), which broke the time cap.
     b1, b2, eps = 0.9, 0.999, 1e-8
