@@ -438,3 +438,23 @@ def test_optimizer_reaches_the_grid_maximum_on_the_shipped_models_first_step():
         res = optimize_action(obj, box, time_cap_s=math.inf, generator=torch.Generator().manual_seed(0),
                               grid_points=scoring_grid_for(gp, box))
         assert res.value >= 0.99 * gmax, (belief, res.value / gmax)
+
+
+def test_discrepancy_fit_is_scaled_along_theta(gp):
+    """The leave-one-liquid-out discrepancy with the θ-direction scale: the same pooled field times
+    the recorded κ = measured / implied θ-projected products (on the rig's data, the small model)."""
+    from bayesense.sim.bottle_data import collect_training_data
+
+    d = collect_training_data(n_points=1500, seed=3)
+    X = torch.as_tensor(np.column_stack([d.theta, d.actions]), dtype=torch.float64)
+    Y = torch.as_tensor(d.features, dtype=torch.float64)
+    S0 = float(gp.params.noise_var) * np.eye(gp.output_dim)
+    base = V._discrepancy(gp, X, Y, d.grasp_id, 0)
+    Sd, ls, field, info = V._discrepancy(gp, X, Y, d.grasp_id, 0, noise_cov=S0)
+    ts = info["theta_scale"]
+    assert ts["pairs"] > 0 and math.isfinite(ts["kappa"]) and ts["kappa"] > 0
+    assert ts["kappa"] == pytest.approx(ts["measured"] / ts["implied"], rel=1e-12)
+    assert sum(ts["per_stratum_implied"]) == pytest.approx(ts["implied"], rel=1e-12)
+    assert torch.equal(Sd, base[0]) and ls == base[1]
+    torch.testing.assert_close(field.var, base[2].var * ts["kappa"], rtol=1e-14, atol=0)
+    assert info["var_mean"] == pytest.approx(float(field.var.mean()), rel=1e-14)

@@ -27,7 +27,7 @@ import torch
 
 from .. import __version__
 from ..active import ActionBox, InformationObjective, make_strategy, optimize_action, scoring_grid_for
-from ..errors import ConfigError, ModelFileError, OutOfDomainError
+from ..errors import ConfigError, InsufficientDataError, ModelFileError, OutOfDomainError
 from ..features.tactile import FEATURE_LOG_FLOOR
 from ..filters import ExactMoments, GPConditional, StateSpaceModel, update
 from ..gaussian import Gaussian
@@ -295,8 +295,11 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, fo
     if out is None or noise_cov is None:
         return out
     Sd, lsd, field, info = out
-    kappa, info["theta_scale"] = estimate_discrepancy_theta_scale(R, np.vstack(D), A, G, L, noise_cov,
-                                                                  np.concatenate(V), Sd, field)
+    try:
+        kappa, info["theta_scale"] = estimate_discrepancy_theta_scale(R, np.vstack(D), A, G, L, noise_cov,
+                                                                      np.concatenate(V), Sd, field)
+    except InsufficientDataError as e:  # a user table without such pairs: keep the pooled scale
+        kappa, info["theta_scale"] = 1.0, {"kappa": 1.0, "skipped": str(e)}
     field = dataclasses.replace(field, var=field.var * kappa)
     info["var_mean"], info["var_max"] = float(field.var.mean()), float(field.var.max())
     return Sd, lsd, field, info

@@ -628,6 +628,9 @@ def estimate_discrepancy_theta_scale(residuals, theta_grad, actions, groups, str
     .. math::
         \kappa = \frac{\sum_{ij} z_i z_j}{\sum_{ij} v(x_i)\, \hat g_i^\top \Sigma_d \hat g_j}.
 
+    :math:`S` is the observation covariance with the unscaled field: one moment step, not iterated
+    (the rescaled field changes S, and so ĝ, a little).
+
     Args:
         residuals: ``(N, E)`` leave-one-liquid-out residuals (the left-out liquid against the
             model conditioned on the others). theta_grad: ``(N, E)`` that fold model's
@@ -681,8 +684,9 @@ def estimate_discrepancy_theta_scale(residuals, theta_grad, actions, groups, str
         impl[k] += float(v[i] @ np.einsum("ne,ef,nf->n", ghat[i], Sd, ghat[j]))
         npairs += int(i.size)
     if npairs == 0 or impl.sum() <= 0:
-        raise InsufficientDataError("no pairs of recordings of the same action from different sessions of a left-out "
-                        "liquid: the discrepancy's scale along θ cannot be measured")
+        raise InsufficientDataError("no pairs of recordings of the same action from different sessions of a "
+                                    "left-out liquid where the discrepancy is non-zero: its scale along θ "
+                                    "cannot be measured")
     kappa = max(float(meas.sum() / impl.sum()), 0.0)
     info = {"kappa": kappa, "pairs": npairs, "measured": float(meas.sum()), "implied": float(impl.sum()),
             "per_stratum_measured": meas.tolist(), "per_stratum_implied": impl.tolist()}
