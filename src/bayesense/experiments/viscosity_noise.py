@@ -77,8 +77,16 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy.linalg import lapack as _lapack
 
-from ..errors import ConfigError, InsufficientDataError, ModelFileError, NonFiniteError, ShapeError
+from ..errors import (
+    ConfigError,
+    InsufficientDataError,
+    ModelFileError,
+    NonFiniteError,
+    NotPSDError,
+    ShapeError,
+)
 from ..gaussian import Gaussian, cholesky
 from ..models.moments import scalar_moments_np, scalar_moments_plan
 
@@ -804,6 +812,25 @@ def _np_vector(v, size: int, name: str) -> np.ndarray:
 REUSE_RHO = 0.999  # an action this correlated with a visited one reuses that action's offsets
 
 
+def _chol_lower(A: np.ndarray, name: str) -> np.ndarray:
+    """Lower Cholesky factor of a small symmetric positive definite matrix, through LAPACK directly
+    (``numpy.linalg.cholesky`` costs ~4 µs of call overhead on an 11×11 matrix, ``dpotrf`` ~1 µs);
+    the library's jittered factorization when rounding made it indefinite."""
+    c, info = _lapack.dpotrf(A, lower=1, clean=1)
+    if info == 0:
+        return c
+    return cholesky(torch.from_numpy(np.ascontiguousarray(A)), name=name, warn=False).numpy()
+
+
+def _tri_inv_lower(L: np.ndarray) -> np.ndarray:
+    """Inverse of a lower-triangular factor with a positive diagonal (LAPACK ``dtrtri``: ~1 µs
+    against ~7 µs for ``numpy.linalg.inv`` at 11×11)."""
+    Li, info = _lapack.dtrtri(L, lower=1)
+    if info != 0:  # a zero pivot: impossible for a Cholesky factor, which has a positive diagonal
+        raise NotPSDError(f"triangular factor is singular at pivot {info}")
+    return Li
+
+
 class RunBelief:
     r"""The belief of one estimation run over θ and, when the model has a noise model, the offsets.
 
@@ -970,10 +997,7 @@ class RunBelief:
             m_new = np.zeros(E)
             C_new = np.zeros((n, E))
             V_new = Kxx.copy()
-        try:
-            LF = np.linalg.cholesky(F)
-        except np.linalg.LinAlgError:  # F ≥ nugget in exact arithmetic; rounding only
-            LF = cholesky(torch.from_numpy(F), name="offset conditional covariance", warn=False).numpy()
+        LF = _chol_lower(F, "offset conditional covariance")  # F ≥ nugget in exact arithmetic
         grow = (W, G, LF, np.sqrt(vx), nug)
         if in_place:
             P2 = Bn[:n + E, :n + E]
@@ -1012,13 +1036,24 @@ class RunBelief:
             Bi2 = np.zeros(B.shape)
             Bi2[:m, :m] = self._linv
             self._Libuf = Bi = Bi2
-        LFi = np.linalg.inv(LF)
+        LFi = _tri_inv_lower(LF)
         Bi[m:m + E, :m] = -LFi @ G.T  # W^T L^{-1} = G^T
         Bi[m:m + E, m:m + E] = LFi
         Bi[:m, m:m + E] = 0.0
         self._linv = Bi[:m + E, :m + E]
-        self._sv = np.vstack([self._sv, sv])
-        self._nug = np.append(self._nug, nug)
+        K = self._sv.shape[0]
+        SB = self.__dict__.get("_svbuf")
+        if SB is None or SB.shape[0] <= K:  # capacity buffers for sqrt v_c and the nugget (views)
+            SB2 = np.zeros((max(16, 2 * K + 1), self.C))
+            SB2[:K] = self._sv
+            NB2 = np.zeros(SB2.shape[0])
+            NB2[:K] = self._nug
+            self._svbuf, self._nugbuf = SB2, NB2
+            SB = SB2
+        SB[K] = sv
+        self._nugbuf[K] = nug
+        self._sv = SB[:K + 1]
+        self._nug = self._nugbuf[:K + 1]
 
     def _predict(self, x: np.ndarray, in_place: bool = False):
         m, P, X, k, grow = self._extend(x, in_place)
@@ -1047,21 +1082,18 @@ class RunBelief:
 
     def update(self, x: torch.Tensor, y_model: torch.Tensor) -> float:
         """Condition on the model-space observation ``y_model`` at action ``x``; returns log p(y)."""
-        from .viscosity import update_belief
-
         if self.bias is None:
+            from .viscosity import update_belief
+
             x = torch.as_tensor(x, dtype=F64).detach().reshape(2)
             upd = update_belief(self.model, self.state, x, y_model)
             self.state = upd.filtered
             return float(upd.log_likelihood)
         m, P, X, y_mean, S, C, grow = self._predict(_np_vector(x, 2, "action"), in_place=True)
-        try:
-            L = np.linalg.cholesky(S)
-        except np.linalg.LinAlgError:  # the library's jittered factorization (reports what it added)
-            L = cholesky(torch.from_numpy(S), name="innovation covariance", warn=False).numpy()
+        L = _chol_lower(S, "innovation covariance")
         # L^{-1} once (E×E), then products: a triangular solve with n right-hand sides through
         # scipy costs more in call overhead and copies than the arithmetic at these sizes
-        Li = np.linalg.inv(L)
+        Li = _tri_inv_lower(L)
         W = Li @ C.T  # (E, n)
         resid = _np_vector(y_model, self.E, "observation") - y_mean
         z = Li @ resid
