@@ -292,14 +292,20 @@ def test_near_repeated_actions_keep_the_offset_algebra_accurate(biased_gp):
     Kss = rb.prior_offset_cov()
     ev = np.linalg.eigvalsh(Kss)
     assert ev.max() / ev.min() > 1e5, ev.max() / ev.min()  # the regime the test is about
-    # a backward-stable Cholesky reproduces its matrix to ~n eps |K|
-    assert np.abs(rb._chol @ rb._chol.T - Kss).max() <= 1e-12 * np.abs(Kss).max()
-    # the factor's inverse, grown beside it, stays an inverse; a solve through it is a triangular solve's
+    # the inverse of K_ss's Cholesky factor, grown block row by block row, stays that inverse: a
+    # fresh factorization of K_ss (LAPACK's) times it gives I, and a solve through it is a
+    # triangular solve's, both to the first-order perturbation bound of a Cholesky factor,
+    # n eps cond(K_ss) (the two factors are each backward stable, so they differ by that much)
     n = Kss.shape[0]
-    assert np.abs(rb._linv @ rb._chol - np.eye(n)).max() <= 1e-9
+    tol = n * np.finfo(float).eps * ev.max() / ev.min()
+    L = np.linalg.cholesky(Kss)
+    Li = rb._linv
+    assert np.abs(np.triu(Li, 1)).max() == 0.0
+    err = np.abs(Li @ L - np.eye(n)).max()
+    assert err <= tol, (err, tol)
     rhs = np.random.default_rng(3).standard_normal((n, 3))
-    ref = solve_triangular(rb._chol, rhs, lower=True)
-    assert np.abs(rb._linv @ rhs - ref).max() <= 1e-10 * np.abs(ref).max()
+    ref = solve_triangular(L, rhs, lower=True)
+    assert np.abs(Li @ rhs - ref).max() <= tol * np.abs(ref).max()
     obj = rb.objective()
     for x in torch.tensor([[0.7, 6.0], [1.0, -10.0], [0.35, 20.0]], dtype=F64):
         st, _, ym, S, C = rb.predict_observation(x)

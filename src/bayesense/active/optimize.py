@@ -19,6 +19,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .box import ActionBox
@@ -85,9 +86,10 @@ def _start_indices(vals: torch.Tensor, grid_shape: tuple[int, ...], n_grid: int,
     if points is None:
         return ranked[:k]
     # distinct starts only: a visited action can coincide with a grid point (a box corner)
+    pts = points.detach().numpy()
     out: list[int] = []
     for i in ranked.tolist():
-        if all(float((points[i] - points[j]).abs().max()) > 1e-9 for j in out):
+        if all(np.abs(pts[i] - pts[j]).max() > 1e-9 for j in out):
             out.append(i)
             if len(out) == k:
                 break

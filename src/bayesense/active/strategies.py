@@ -126,14 +126,19 @@ class ActiveStrategy(Strategy):
     objective_factory: object = None  # belief -> objective; default InformationObjective(gp, mean, cov)
     name: str = field(default="active", init=False)
 
+    def search(self, objective, generator: torch.Generator | None) -> OptimizeResult:
+        """Maximize ``objective`` as this strategy does: the model's scoring grid, the objective's
+        suggested starts (if it has any), the strategy's time cap and optimizer options."""
+        opts = {"grid_points": scoring_grid_for(self.gp, self.box),
+                "candidates": getattr(objective, "suggested_starts", None), **self.optimizer_options}
+        return optimize_action(objective, self.box, time_cap_s=self.time_cap_s, generator=generator, **opts)
+
     def _select(self, step, belief, generator, t0):
         if self.objective_factory is not None:
             objective = self.objective_factory(belief)
         else:
             objective = InformationObjective(self.gp, belief.mean, belief.cov)
-        opts = {"grid_points": scoring_grid_for(self.gp, self.box),
-                "candidates": getattr(objective, "suggested_starts", None), **self.optimizer_options}
-        res = optimize_action(objective, self.box, time_cap_s=self.time_cap_s, generator=generator, **opts)
+        res = self.search(objective, generator)
         return Selection(res.x, (time.perf_counter() - t0) * 1e3, mi=res.value, detail=res)
 
 

@@ -26,7 +26,7 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..active import ActionBox, InformationObjective, make_strategy, optimize_action, scoring_grid_for
+from ..active import ActionBox, InformationObjective, make_strategy
 from ..errors import ConfigError, InsufficientDataError, ModelFileError, OutOfDomainError
 from ..features.tactile import FEATURE_LOG_FLOOR
 from ..filters import ExactMoments, GPConditional, StateSpaceModel, update
@@ -764,14 +764,13 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
             r, t = visited[i]
             states.append((f"{r.liquid} seed {r.seed} after step {t}", t, _replayed_belief(gp, r, t)))  # type: ignore[attr-defined]
     opt_rows = []
+    searcher = make_strategy("active", box, FIRST_ACTION, gp=gp, time_cap_s=cfg.time_cap_s)  # the loop's search
     gen = torch.Generator().manual_seed(seed)
     grid = box.grid(201)
     for j, (label, t, rb) in enumerate(states):
         obj = rb.objective()
         grid_max = float(_values_on(obj, grid).max())
-        ours = [optimize_action(obj, box, time_cap_s=cfg.time_cap_s, generator=gen,
-                                grid_points=scoring_grid_for(gp, box),
-                                candidates=getattr(obj, "suggested_starts", None)) for _ in range(3)]
+        ours = [searcher.search(obj, gen) for _ in range(3)]
         th = rb.theta
         row = {"state": label, "steps_replayed": t, "belief": [float(th.mean[0]), float(th.cov[0, 0])],
                "visited_actions": rb.num_blocks,

@@ -497,6 +497,28 @@ def _nnls2(g11: float, g12: float, g22: float, b1: float, b2: float) -> tuple[fl
     return min(((float(c @ G @ c - 2 * c @ b), c) for c in cands), key=lambda t: t[0])
 
 
+def _same_action_pairs(A: np.ndarray, g: np.ndarray, strata=None):
+    """Pairs of rows recorded at the same action (to 1e-6) in different grasp sessions, and within
+    the same stratum when ``strata`` is given: one ``(i, j)`` pair of index arrays per such action."""
+    key = np.round(A * 1e6).astype(np.int64)
+    if strata is not None:
+        _, st = np.unique(np.asarray(strata).reshape(-1), return_inverse=True)
+        key = np.column_stack([key, st.reshape(-1)])
+    _, inv = np.unique(key, axis=0, return_inverse=True)
+    inv = inv.reshape(-1)
+    order = np.argsort(inv, kind="stable")
+    gs = inv[order]
+    starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
+    for s0, e0 in zip(starts, np.r_[starts[1:], gs.size], strict=True):
+        rows = order[s0:e0]
+        if rows.size < 2:
+            continue
+        i, j = np.triu_indices(rows.size, 1)
+        ok = g[rows[i]] != g[rows[j]]
+        if ok.any():
+            yield rows[i[ok]], rows[j[ok]]
+
+
 def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengthscale,
                          nodes: tuple[int, int] = (13, 13), smooth_cells: float = 0.7, min_groups: int = 20,
                          strata=None, seed: int = 0, max_pairs: int = 200_000):
@@ -536,12 +558,6 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
     R = np.asarray(residuals, float)
     A = np.asarray(actions, float).reshape(-1, 2)
     g = np.asarray(groups).reshape(-1)
-    key = np.round(A * 1e6).astype(np.int64)
-    if strata is not None:
-        _, st = np.unique(np.asarray(strata).reshape(-1), return_inverse=True)
-        key = np.column_stack([key, st.reshape(-1)])
-    _, inv = np.unique(key, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
     nf, na = nodes
     fn = np.linspace(box_lower[0], box_upper[0], nf)
     an = np.linspace(box_lower[1], box_upper[1], na)
@@ -550,25 +566,14 @@ def estimate_discrepancy(residuals, actions, groups, box_lower, box_upper, lengt
     M = np.zeros((R.shape[1], R.shape[1]))
     n_pairs = 0
     n_groups = 0
-    order = np.argsort(inv, kind="stable")
-    gs = inv[order]
-    starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
-    ends = np.r_[starts[1:], gs.size]
-    for s0, e0 in zip(starts, ends, strict=True):
-        rows = order[s0:e0]
-        if rows.size < 2:
-            continue
-        i, j = np.triu_indices(rows.size, 1)
-        ok = g[rows[i]] != g[rows[j]]
-        if not ok.any():
-            continue
-        ri, rj = R[rows[i[ok]]], R[rows[j[ok]]]
-        f, a = A[rows[0]]
+    for i, j in _same_action_pairs(A, g, strata):
+        ri, rj = R[i], R[j]
+        f, a = A[i[0]]
         u, v = _nearest_node(f, fn), _nearest_node(a, an)
         acc[u, v] += (ri * rj).mean(1).sum()
-        cnt[u, v] += ok.sum()
+        cnt[u, v] += i.size
         M += ri.T @ rj
-        n_pairs += int(ok.sum())
+        n_pairs += int(i.size)
         n_groups += 1
     if n_groups < min_groups:
         return None
@@ -670,23 +675,10 @@ def estimate_discrepancy_theta_scale(residuals, theta_grad, actions, groups, str
     ghat = q / np.sqrt(np.maximum(info_theta, 1e-300))[:, None]
     z = np.einsum("ne,ne->n", ghat, R)
     _, lab = np.unique(st, return_inverse=True)
-    key = np.column_stack([np.round(A * 1e6).astype(np.int64), lab.reshape(-1)])
-    _, inv = np.unique(key, axis=0, return_inverse=True)
-    inv = inv.reshape(-1)
+    lab = lab.reshape(-1)
     meas, impl = np.zeros(lab.max() + 1), np.zeros(lab.max() + 1)
     npairs = 0
-    order = np.argsort(inv, kind="stable")
-    gs = inv[order]
-    starts = np.flatnonzero(np.r_[True, gs[1:] != gs[:-1]])
-    for s0, e0 in zip(starts, np.r_[starts[1:], gs.size], strict=True):
-        rows = order[s0:e0]
-        if rows.size < 2:
-            continue
-        i, j = np.triu_indices(rows.size, 1)
-        ok = g[rows[i]] != g[rows[j]]
-        i, j = rows[i[ok]], rows[j[ok]]
-        if i.size == 0:
-            continue
+    for i, j in _same_action_pairs(A, g, st):
         k = lab[i[0]]
         meas[k] += float(z[i] @ z[j])
         impl[k] += float(v[i] @ np.einsum("ne,ef,nf->n", ghat[i], Sd, ghat[j]))
@@ -848,8 +840,8 @@ class RunBelief:
     stored: appending it keeps every moment exact. Holding the sum, not each component, halves the
     state against one block per component (≤ 221 instead of ≤ 441 values for 20 steps of the
     viscosity model), which is what the update's cost scales with (its downdate is quadratic in it).
-    The Cholesky factor of :math:`K_{ss}` over the stored actions, and its inverse, grow by a
-    block row per new action. The sum carries a nugget, an independent offset per distinct action of variance
+    The inverse :math:`L^{-1}` of :math:`K_{ss}`'s Cholesky factor over the stored actions grows
+    by a block row per new action (L itself is never needed). The sum carries a nugget, an independent offset per distinct action of variance
     :func:`offset_nugget` (1e-6 of the offsets' mean variance there): it is part of the model, so
     the moments stay exact, and it bounds the condition number of :math:`K_{ss}` when the optimizer
     returns to near a visited action (without it, :math:`K_{ss}` reached a condition number of
@@ -892,9 +884,8 @@ class RunBelief:
             self._sig_flat = np.stack(self._cov_np).reshape(self.C, -1)  # (C, E E): the Σ_c, flattened
             self._sv = np.zeros((0, self.C))  # sqrt v_c at the stored actions
             self._nug = np.zeros(0)  # the nugget's variance at the stored actions
-            # lower Cholesky factor L of K_ss and its inverse, each grown a block row per new action
-            # (views of capacity buffers: no copy per action)
-            self._chol = np.zeros((0, 0))
+            # the inverse of K_ss's lower Cholesky factor L, grown a block row per new action
+            # (a view of a capacity buffer: no copy per action)
             self._linv = np.zeros((0, 0))
 
     @property
@@ -949,8 +940,8 @@ class RunBelief:
     def _extend(self, x: np.ndarray, in_place: bool = False):
         """``(mean, cov, actions, k, grow)``: the state with the offset block of ``x`` (appended if new), numpy.
 
-        ``grow`` is None when a visited block is reused, else ``(W, chol F, sqrt v(x), nugget)``,
-        the new block row of :math:`K_{ss}`'s Cholesky factor (:meth:`_commit_chol`). With
+        ``grow`` is None when a visited block is reused, else ``(G, chol F, sqrt v(x), nugget)``,
+        what the new block row of :math:`L^{-1}` is made of (:meth:`_commit_chol`). With
         ``in_place`` the covariance is the capacity buffer's corner (see :meth:`_buffer`; the current state's values are untouched);
         otherwise a new array, or the current one when a visited block is reused.
         """
@@ -998,7 +989,7 @@ class RunBelief:
             C_new = np.zeros((n, E))
             V_new = Kxx.copy()
         LF = _chol_lower(F, "offset conditional covariance")  # F ≥ nugget in exact arithmetic
-        grow = (W, G, LF, np.sqrt(vx), nug)
+        grow = (G, LF, np.sqrt(vx), nug)
         if in_place:
             P2 = Bn[:n + E, :n + E]
         else:
@@ -1010,30 +1001,21 @@ class RunBelief:
         return np.concatenate([m, m_new]), P2, np.concatenate([X, x.reshape(1, 2)]), K, grow
 
     def _commit_chol(self, grow) -> None:
-        """Append the new action's block row ``[W^T, chol F]`` to the Cholesky factor L of ``K_ss``, and
-        ``[-LF^{-1} W^T L^{-1}, LF^{-1}]`` (``LF = chol F``) to its inverse.
+        """Append the new action's block row ``[-LF^{-1} W^T L^{-1}, LF^{-1}]`` to :math:`L^{-1}`,
+        the inverse of ``K_ss``'s Cholesky factor L, whose new block row is ``[W^T, LF]``
+        (``W = L^{-1} K_sx``, ``LF = chol F``; ``W^T L^{-1} = G^T``).
 
-        The inverse's rows follow from L's by block forward substitution, with rounding error of
-        order cond(L) times the unit roundoff: measured max |L^{-1} L - I| ≤ 3e-10 at cond(K_ss) = 2e8
-        (40 actions 0.003 Hz apart; the nugget bounds the condition number), and a solve through it
-        agrees with a triangular solve to 2e-13 relative. A test checks both on 30 near-repeated
-        actions.
+        This is block forward substitution, with rounding error of order cond(L) times the unit
+        roundoff: measured max |L^{-1} L - I| ≤ 3e-10 at cond(K_ss) = 2e8 (40 actions 0.003 Hz
+        apart; the nugget bounds the condition number), and a solve through it agrees with a
+        triangular solve to 2e-13 relative. A test checks both on 30 near-repeated actions.
         """
-        W, G, LF, sv, nug = grow
-        m, E = W.shape[0], LF.shape[0]
-        B = self.__dict__.get("_Lbuf")
-        if B is None or B.shape[0] < m + E:  # grow the capacity (amortized: no copy per action)
-            B2 = np.zeros((max(m + E, 64, 2 * (0 if B is None else B.shape[0])),) * 2)
-            B2[:m, :m] = self._chol
-            self._Lbuf = B = B2
-        B[m:m + E, :m] = W.T
-        B[m:m + E, m:m + E] = LF
-        B[:m, m:m + E] = 0.0
-        self._chol = B[:m + E, :m + E]  # a view of the buffer's corner
+        G, LF, sv, nug = grow
+        m, E = G.shape[0], LF.shape[0]
         # L^{-1} grows by the block row [-LF^{-1} W^T L^{-1}, LF^{-1}]
         Bi = self.__dict__.get("_Libuf")
-        if Bi is None or Bi.shape[0] < m + E:
-            Bi2 = np.zeros(B.shape)
+        if Bi is None or Bi.shape[0] < m + E:  # grow the capacity (amortized: no copy per action)
+            Bi2 = np.zeros((max(m + E, 64, 2 * (0 if Bi is None else Bi.shape[0])),) * 2)
             Bi2[:m, :m] = self._linv
             self._Libuf = Bi = Bi2
         LFi = _tri_inv_lower(LF)
