@@ -164,8 +164,13 @@ class GPConditional:
         return Moments(out_mean, out_cov, cross)
 
     def sample(self, x: Tensor, inputs: Tensor | None, generator: torch.Generator) -> Tensor:
-        """One draw of the output per leading index, ``(..., m)``."""
-        m, v = self._eval.mean_var(self._z(x, inputs))
+        """One draw of the output per leading index, ``(..., m)``.
+
+        A cloud ``(N, n)`` is evaluated by kernel interpolation over its varying inputs where that
+        pays (:meth:`bayesense.models.FastPredictor.mean_var_cloud`: every kernel entry within
+        α²·4 eps, as accurate as the dense evaluation), else densely.
+        """
+        m, v = self._eval.mean_var_cloud(self._z(x, inputs))
         eps = torch.randn(m.shape, generator=generator, dtype=m.dtype)
         return self._with_passthrough(m + v.sqrt().unsqueeze(-1) * eps, x)
 
@@ -174,6 +179,6 @@ class GPConditional:
         if self.p:
             raise ConfigError("a GP conditional with pass-through components has no density; "
                               "use it as a transition, not an observation")
-        m, v = self._eval.mean_var(self._z(x, inputs))
+        m, v = self._eval.mean_var_cloud(self._z(x, inputs))  # as in sample
         v = v.unsqueeze(-1)
         return -0.5 * (((y - m).pow(2) / v) + torch.log(v) + LOG2PI).sum(-1)

@@ -299,6 +299,32 @@ class FastPredictor:
         k = self.kernel(z)
         return self.m0 + k @ self.beta, self.var_y(k)
 
+    def mean_var_cloud(self, z: Tensor) -> tuple[Tensor, Tensor]:
+        """:meth:`mean_var` at a particle cloud ``(N, D)``, by kernel interpolation where it pays.
+
+        Most inputs of a particle filter's GP are the same for every particle; over the few that
+        vary, each kernel row is interpolated in Chebyshev points on the cloud's bounding box to
+        within α²·4 eps per entry (a-priori bound; :mod:`bayesense.models.cloud`), so the variance
+        costs :math:`2RU^2 + 2NR^2` instead of :math:`2NU^2`. Falls back to :meth:`mean_var` for
+        batched input, more than two varying dims, or no gain.
+        """
+        from .cloud import plan_cloud
+
+        if z.dim() != 2 or z.shape[0] < 32:
+            return self.mean_var(z)
+        plan = plan_cloud(z, self.ls, self.B.shape[0])
+        if plan is None:
+            return self.mean_var(z)
+        W = self.kernel(plan.grid)  # (R, U)
+        Wb = W @ self.beta  # (R, E)
+        M = (W @ self.B) @ W.T  # (R, R)
+        psi = plan.basis(z)
+        if psi is None:  # every particle at the same input
+            N = z.shape[0]
+            return (self.m0 + Wb).expand(N, -1), self.var_y(W).expand(N)
+        quad = torch.linalg.vecdot(psi @ M, psi)
+        return self.m0 + psi @ Wb, (self.sf2 - quad).clamp_min(0.0) + self.sn2
+
     def mean_jac_var(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Mean ``(..., E)``, Jacobian ``(..., E, D)`` and y-variance ``(...,)``."""
         k = self.kernel(z)  # (..., U)
