@@ -34,6 +34,7 @@ import torch
 
 from ..errors import ConfigError, InsufficientDataError, ShapeError
 from ..gaussian import DEFAULT_DTYPE, as_tensor, check_finite, cholesky
+from .cloud import plan_cloud
 from .kernels import se_kernel, se_kernel_vec
 
 Tensor = torch.Tensor
@@ -308,8 +309,6 @@ class FastPredictor:
         costs :math:`2RU^2 + 2NR^2` instead of :math:`2NU^2`. Falls back to :meth:`mean_var` for
         batched input, more than two varying dims, or no gain.
         """
-        from .cloud import plan_cloud
-
         if z.dim() != 2 or z.shape[0] < 32:
             return self.mean_var(z)
         plan = plan_cloud(z, self.ls, self.B.shape[0])
