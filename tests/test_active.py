@@ -516,3 +516,35 @@ def test_start_indices_skip_duplicate_points():
     idx = _start_indices(vals, (3, 3), 9, 3, n_peak=10, points=cand).tolist()
     assert len(idx) == 3 and len({tuple(cand[i].tolist()) for i in idx}) == 3
     assert _start_indices(vals, (3, 3), 9, 3, n_peak=10).tolist()[:2] in ([8, 9], [9, 8])  # without points: both
+
+
+class _WithGradient:
+    """A bump that supplies its own gradient, counting the calls of each path."""
+
+    def __init__(self, c, w):
+        self.f = bump(c, w)
+        self.calls = {"value": 0, "value_and_grad": 0}
+
+    def __call__(self, x):
+        self.calls["value"] += 1
+        return self.f(x)
+
+    def value_and_grad(self, x):
+        self.calls["value_and_grad"] += 1
+        u = x.detach().clone().requires_grad_(True)
+        v = self.f(u)
+        (g,) = torch.autograd.grad(v.sum(), u)
+        return v.detach(), g
+
+
+def test_optimize_uses_an_objectives_own_gradient_and_follows_the_same_path():
+    """An objective with ``value_and_grad`` is scored once by value, then stepped with its own
+    gradient (no autograd through __call__); the search is the autograd one step for step."""
+    c, w = (0.77, 7.3), (0.15, 15.0)
+    own = _WithGradient(c, w)
+    res = optimize_action(own, BOX, time_cap_s=math.inf, generator=torch.Generator().manual_seed(3))
+    ref = optimize_action(bump(c, w), BOX, time_cap_s=math.inf, generator=torch.Generator().manual_seed(3))
+    assert own.calls["value"] == 1 and own.calls["value_and_grad"] == res.iterations >= 2
+    assert res.iterations == ref.iterations and res.stopped_by == ref.stopped_by
+    torch.testing.assert_close(res.x, ref.x, rtol=0, atol=1e-12)
+    assert res.value == pytest.approx(ref.value, rel=1e-14)

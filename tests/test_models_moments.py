@@ -313,3 +313,31 @@ def test_scalar_belief_moments_equal_full_moments(kind, dim, dense, monkeypatch)
     with pytest.raises(ShapeError):
         M.scalar_belief_moments(gp, 0.0, 1.0, torch.zeros(D, dtype=F64))
 
+
+
+@pytest.mark.parametrize(("u_idx", "eig"), [([0], False), ([0], True), ([0, 2], True)])
+@pytest.mark.parametrize("kind", ["exact", "fitc"])
+def test_partial_moments_jet_equals_the_autograd_jacobian(kind, u_idx, eig, monkeypatch):
+    """``jet``'s closed-form derivatives along each known input equal autograd through ``__call__``
+    (the same closed form differentiated another way), and its moments equal ``__call__``'s."""
+    if eig:
+        monkeypatch.setattr(M, "SERIES_TERMS_MAX", 0)
+    D, E = 4, 3
+    gp = random_gp(D, E, kind, True, seed=21)
+    g = torch.Generator().manual_seed(22)
+    Du, Dk = len(u_idx), D - len(u_idx)
+    Ru = 0.6 * torch.randn(Du, Du, generator=g, dtype=F64)
+    pm = gp.partial_moments(0.5 * torch.randn(Du, generator=g, dtype=F64), Ru @ Ru.T, u_idx)
+    x = 1.5 * torch.randn(7, Dk, generator=g, dtype=F64)
+    mo, d_mean, d_cov, d_cross = pm.jet(x)
+    ref = pm(x)
+    for a, b in zip(mo, ref, strict=True):
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    assert d_mean.shape == (7, Dk, E) and d_cov.shape == (7, Dk, E, E) and d_cross.shape == (7, Dk, Du, E)
+    for got, field in ((d_mean, "mean"), (d_cov, "cov"), (d_cross, "cross_cov")):
+        J = torch.autograd.functional.jacobian(lambda z, f=field: getattr(pm(z), f), x)  # (7, ..., 7, Dk)
+        per = torch.stack([J[b, ..., b, :] for b in range(7)]).movedim(-1, 1)  # (7, Dk, ...)
+        # two evaluations of one closed form: rounding relative to the largest derivative
+        assert float((got - per).abs().max()) <= 1e-10 * float(per.abs().max())
+    with pytest.raises(ShapeError):
+        pm.jet(torch.zeros(3, Dk + 1, dtype=F64))

@@ -138,9 +138,11 @@ def _toy_biased_gp(kind: str):
     if kind.startswith("grasp+discrepancy"):
         fn, an = torch.linspace(0.3, 1.1, 5, dtype=F64), torch.linspace(-25, 25, 3, dtype=F64)
         var = 0.02 + 0.3 * nv * (fn[:, None] - 0.3) * torch.ones(1, 3, dtype=F64)
+        if kind.endswith("tilted"):  # varying along the angle too
+            var = var * (1.0 + 0.5 * (an / 25.0 + 1.0))
         Sd = torch.tensor([[1.0, -0.2, 0.0], [-0.2, 1.0, 0.4], [0.0, 0.4, 1.0]], dtype=F64)
         long = (0.4, (1.5, 90.0)) if "long" in kind else (0.0, None)
-        jit = 0.05 if kind.endswith("jitter") else 0.0  # θ's per-recording perturbation
+        jit = 0.05 if "jitter" in kind else 0.0  # θ's per-recording perturbation
         bias = GraspBias(N, 0.5 * N, (0.1, 8.0), Sd, (0.25, 30.0), ScaleField(fn, an, var), *long, jit)
     gp.meta = {**gp.meta, "grasp_bias": bias.to_meta()}
     return gp
@@ -553,3 +555,44 @@ def test_discrepancy_theta_scale_bad_input():
         estimate_discrepancy_theta_scale(R, D, A[:-1], G, L, S0, lat, Sd, field)
     with pytest.raises(InsufficientDataError):  # every recording from one session: no pairs
         estimate_discrepancy_theta_scale(R, D, A, np.zeros_like(G), L, S0, lat, Sd, field)
+
+
+@pytest.mark.parametrize("kind", ["grasp", "grasp+discrepancy+long", "grasp+discrepancy+long+jitter+tilted"])
+@pytest.mark.parametrize("history", [0, 3])
+def test_objective_value_and_grad_equal_autograd(kind, history):
+    """The closed-form gradient that the optimizer uses equals autograd through ``__call__``, with
+    and without stored offsets, inside the box and on its faces and corners (where the scale field
+    is clamped, as autograd's clamp)."""
+    gp = _toy_biased_gp(kind)
+    rb = _history(gp, HISTORY[:history]) if history else RunBelief(gp, (1.5, 0.6))
+    obj = rb.objective()
+    gen = torch.Generator().manual_seed(23)
+    lo, hi = torch.tensor(LO, dtype=F64), torch.tensor(HI, dtype=F64)
+    x = lo + (hi - lo) * torch.rand(40, 2, generator=gen, dtype=F64)
+    x[:4] = torch.tensor([[0.3, -25.0], [1.1, 25.0], [0.3, 25.0], [0.7, -25.0]], dtype=F64)
+    x[4] = torch.tensor(HISTORY[1], dtype=F64)  # on a visited action
+    x[5:7] = torch.tensor([[1.15, 3.0], [0.6, -27.0]], dtype=F64)  # just outside: the clamped field
+    u = x.clone().requires_grad_(True)
+    v_ref = obj(u)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), u)
+    v, g = obj.value_and_grad(x)
+    torch.testing.assert_close(v, v_ref.detach(), rtol=1e-12, atol=1e-15)
+    # per action dim, relative to the largest derivative along it (rounding of one closed form
+    # evaluated in two orders; measured ~1e-9 on the shipped model, ~1e-12 here)
+    scale = g_ref.abs().amax(0)
+    assert float(((g - g_ref).abs() / scale).max()) <= 1e-8
+    if history:
+        # the offsets' quadratic term in general position: the filter's states happen to give
+        # symmetric E×E blocks, so perturb C_bb by a random matrix that keeps only the symmetry
+        # C[k, i, l, j] = C[l, j, k, i] that the closed form relies on
+        CK, E = obj.C_bb.shape[0], obj.E
+        # (positive semidefinite, so that S stays positive definite)
+        A = torch.randn(CK * E, CK * E, generator=gen, dtype=F64) / CK * E
+        R = (A @ A.T).reshape(CK, E * CK * E)  # rows (k, i), columns (l, j) -> (k, (i, l, j))
+        obj.C_bb = obj.C_bb + 0.1 * float(obj.C_bb.abs().max()) * R
+        u = x.clone().requires_grad_(True)
+        v_ref = obj(u)
+        (g_ref,) = torch.autograd.grad(v_ref.sum(), u)
+        v, g = obj.value_and_grad(x)
+        torch.testing.assert_close(v, v_ref.detach(), rtol=1e-12, atol=1e-15)
+        assert float(((g - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-8

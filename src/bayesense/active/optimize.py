@@ -179,7 +179,13 @@ def optimize_action(
     best_val, best_u = float(vals[best_i]), cand[best_i].clone()
     start_value = best_val
     k = min(n_starts, cand.shape[0])
-    u = cand[_start_indices(vals, grid_shape, n_grid, k, n_peak, cand)].clone().requires_grad_(True)
+    # an objective that gives its own gradient (value_and_grad(x) -> (values, d values / d x)) is
+    # differentiated in closed form; any other through autograd
+    value_and_grad = getattr(objective, "value_and_grad", None)
+    u = cand[_start_indices(vals, grid_shape, n_grid, k, n_peak, cand)].clone()
+    if value_and_grad is None:
+        u.requires_grad_(True)
+    span = box.hi() - box.lo()
     # Adam (Kingma & Ba 2015, torch.optim.Adam's defaults) written out: the first construction of a
     # torch.optim optimizer in a process imports torch._dynamo (~1 s), which broke the time cap.
     b1, b2, eps = 0.9, 0.999, 1e-8
@@ -193,7 +199,10 @@ def optimize_action(
             stopped_by = "time_cap"
             it -= 1
             break
-        v = objective(box.from_unit(u))
+        if value_and_grad is None:
+            v = objective(box.from_unit(u))
+        else:
+            v, gx = value_and_grad(box.from_unit(u))
         evaluations += k
         with torch.no_grad():
             j = int(torch.argmax(v))
@@ -203,7 +212,10 @@ def optimize_action(
         if stall >= patience:
             stopped_by = "converged"
             break
-        (g,) = torch.autograd.grad(v.sum(), u)  # ascent direction; starts are independent
+        if value_and_grad is None:
+            (g,) = torch.autograd.grad(v.sum(), u)  # ascent direction; starts are independent
+        else:
+            g = gx * span  # chain rule to the unit cube
         with torch.no_grad():
             m1.mul_(b1).add_(g, alpha=1 - b1)
             m2.mul_(b2).addcmul_(g, g, value=1 - b2)

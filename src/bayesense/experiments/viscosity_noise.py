@@ -246,6 +246,26 @@ class ScaleField:
         return ((1 - u) * (1 - w) * V[i, j] + u * (1 - w) * V[i + 1, j] + (1 - u) * w * V[i, j + 1]
                 + u * w * V[i + 1, j + 1])
 
+    def at_with_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`at` and its gradient in ``x``, ``(...)`` and ``(..., 2)`` (zero across a clamped side,
+        as autograd gives: torch's clamp passes the gradient on its bounds, not beyond them)."""
+        def locate(nodes, v):
+            lo, hi, n = float(nodes[0]), float(nodes[-1]), nodes.numel()
+            inside = ((v >= lo) & (v <= hi)).to(v.dtype)
+            v = v.clamp(lo, hi)
+            i = torch.floor((v - lo) * ((n - 1) / (hi - lo))).long().clamp(0, n - 2)
+            step = nodes[i + 1] - nodes[i]
+            return i, (v - nodes[i]) / step, inside / step
+
+        i, u, du = locate(self.f_nodes, x[..., 0])
+        j, w, dw = locate(self.a_nodes, x[..., 1])
+        V = self.var
+        v00, v10, v01, v11 = V[i, j], V[i + 1, j], V[i, j + 1], V[i + 1, j + 1]
+        val = (1 - u) * (1 - w) * v00 + u * (1 - w) * v10 + (1 - u) * w * v01 + u * w * v11
+        gf = ((1 - w) * (v10 - v00) + w * (v11 - v01)) * du
+        ga = ((1 - u) * (v01 - v00) + u * (v11 - v10)) * dw
+        return val, torch.stack([gf, ga], -1)
+
     def at_float(self, f: float, a: float) -> float:
         """:meth:`at` for one action given as floats (the filter's hot path; not differentiable)."""
         tab = self.__dict__.get("_table")
@@ -303,6 +323,21 @@ class OffsetComponent:
             k2 = torch.exp(-0.5 * ((x - X) / torch.as_tensor(self.long_lengthscale, dtype=F64)).pow(2).sum(-1))
             k = (1.0 - self.long_share) * k + self.long_share * k2
         return k
+
+    def corr_with_grad(self, x: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`corr` for ``x`` ``(..., 1, 2)`` against ``X`` ``(K, 2)``, and its gradient in ``x``:
+        ``(..., K)`` and ``(..., 2, K)``."""
+        d = x - X  # (..., K, 2)
+        ls2 = torch.as_tensor(self.lengthscale, dtype=F64).pow(2)
+        k = torch.exp(-0.5 * (d.pow(2) / ls2).sum(-1))
+        g = -k.unsqueeze(-2) * (d / ls2).transpose(-1, -2)  # (..., 2, K)
+        if self.long_share > 0:
+            ll2 = torch.as_tensor(self.long_lengthscale, dtype=F64).pow(2)
+            k2 = torch.exp(-0.5 * (d.pow(2) / ll2).sum(-1))
+            g2 = -k2.unsqueeze(-2) * (d / ll2).transpose(-1, -2)
+            k = (1.0 - self.long_share) * k + self.long_share * k2
+            g = (1.0 - self.long_share) * g + self.long_share * g2
+        return k, g
 
     def corr_np(self, x: np.ndarray, X: np.ndarray) -> np.ndarray:
         """:meth:`corr` in numpy (the filter's hot path)."""
@@ -1179,7 +1214,8 @@ class BiasedInformationObjective:
             P_tb = a @ self.C_tb  # (..., E)
             CK = a.shape[-1]
             T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)  # Σ_k a_k C[k, i, l, j]
-            P_bb = P_bb + torch.einsum("...ilj,...l->...ij", T, a)
+            # Σ_l T[i, l, j] a_l as a batched product (einsum's path planning cost more than the sum)
+            P_bb = P_bb + (a[..., None, None, :] @ T).squeeze(-2)
         else:
             P_tb = torch.zeros_like(C_tf)
         K = P_tb.unsqueeze(-1) * (C_tf / self.var_t).unsqueeze(-2)  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
@@ -1188,6 +1224,81 @@ class BiasedInformationObjective:
         L = cholesky(0.5 * (S + S.transpose(-1, -2)), name="S", warn=False)
         r = torch.linalg.solve_triangular(L, C, upper=False)[..., 0].pow(2).sum(-1) / self.var_t
         return -0.5 * torch.log1p(-r.clamp_max(1 - 1e-15))
+
+
+    def value_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r""":meth:`__call__` and its gradient in ``x``, ``(...)`` and ``(..., 2)``, in closed form.
+
+        What the optimizer's inner loop calls: the same arithmetic as :meth:`__call__`, carried with
+        its derivatives along the two action dims (the GP moments by
+        :meth:`~bayesense.models.moments.PartialMoments.jet`), then
+        :math:`\partial r = (2 w^\top \partial C - w^\top \partial S\, w) / \Sigma_{\theta\theta}`,
+        :math:`w = S^{-1} C`, and :math:`\partial I = \tfrac12 \partial r / (1 - r)`. No autograd graph:
+        at the optimizer's six starts its bookkeeping took more time than the arithmetic. Checked
+        against autograd through :meth:`__call__` in ``tests/test_viscosity_noise.py``.
+        """
+        m, _, dS_f, dC_f = self.partial.jet(x)  # dS_f (..., 2, E, E), dC_f (..., 2, 1, E)
+        C_tf = m.cross_cov[..., 0, :] * self.shrink  # (..., E)
+        dC_tf = dC_f[..., 0, :] * self.shrink  # (..., 2, E)
+        vx, dvx = [], []
+        for comp in self.comps:
+            if comp.scale is None:
+                vx.append(None)
+                dvx.append(None)
+                continue
+            v, g = comp.scale.at_with_grad(x)
+            pos = (v > 0).to(v.dtype)  # clamp_min(0), as __call__
+            vx.append(v.clamp_min(0))
+            dvx.append(g * pos.unsqueeze(-1))
+        P_bb = self.floor + sum(cn if v is None else v[..., None, None] * cn
+                                for v, cn in zip(vx, self.cov_nug, strict=True))
+        dP_bb = sum(g[..., None, None] * cn for g, cn in zip(dvx, self.cov_nug, strict=True) if g is not None)
+        if not torch.is_tensor(dP_bb):
+            dP_bb = torch.zeros(*x.shape, self.E, self.E, dtype=F64)
+        if self.K:
+            a, da = [], []
+            for c, comp in enumerate(self.comps):
+                p, dp = comp.corr_with_grad(x.unsqueeze(-2), self.actions)  # (..., K), (..., 2, K)
+                if vx[c] is not None:
+                    sv = vx[c].sqrt()
+                    # d sqrt(v) = dv / (2 sqrt v); 0 where v = 0 (autograd would give NaN there)
+                    dsv = torch.where((sv > 0).unsqueeze(-1), 0.5 * dvx[c] / sv.clamp_min(1e-300).unsqueeze(-1),
+                                      torch.zeros_like(dvx[c]))
+                    dp = (dp * sv[..., None, None] + p.unsqueeze(-2) * dsv.unsqueeze(-1)) * self.sX[c]
+                    p = p * sv.unsqueeze(-1) * self.sX[c]
+                a.append(p)
+                da.append(dp)
+            a = torch.cat(a, dim=-1)  # (..., CK)
+            da = torch.cat(da, dim=-1)  # (..., 2, CK)
+            P_tb = a @ self.C_tb  # (..., E)
+            dP_tb = da @ self.C_tb  # (..., 2, E)
+            CK = a.shape[-1]
+            T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)
+            P_bb = P_bb + (a[..., None, None, :] @ T).squeeze(-2)
+            # d(a^T C a) = Z + Z^T with Z_ij = Σ_l da_l T[i, l, j], since C[k, i, l, j] = C[l, j, k, i]
+            Z = (da[..., :, None, None, :] @ T.unsqueeze(-4)).squeeze(-2)  # (..., 2, E, E)
+            dP_bb = dP_bb + Z + Z.transpose(-1, -2)
+        else:
+            P_tb = torch.zeros_like(C_tf)
+            dP_tb = torch.zeros_like(dC_tf)
+        vt = self.var_t
+        K = P_tb.unsqueeze(-1) * (C_tf / vt).unsqueeze(-2)
+        dK = (dP_tb.unsqueeze(-1) * (C_tf / vt)[..., None, None, :]
+              + P_tb[..., None, :, None] * (dC_tf / vt).unsqueeze(-2))  # (..., 2, E, E)
+        S = m.cov + self.adjust + P_bb + K + K.transpose(-1, -2)
+        dS = dS_f + dP_bb + dK + dK.transpose(-1, -2)
+        dS = 0.5 * (dS + dS.transpose(-1, -2))
+        C = C_tf + P_tb  # (..., E)
+        dC = dC_tf + dP_tb  # (..., 2, E)
+        L = cholesky(0.5 * (S + S.transpose(-1, -2)), name="S", warn=False)
+        w = torch.cholesky_solve(C.unsqueeze(-1), L)  # (..., E, 1)
+        r = (C.unsqueeze(-2) @ w)[..., 0, 0] / vt
+        wv = w[..., 0]  # (..., E)
+        dr = (2.0 * (dC * wv.unsqueeze(-2)).sum(-1)
+              - (wv.unsqueeze(-2).unsqueeze(-2) @ dS @ w.unsqueeze(-3))[..., 0, 0]) / vt  # (..., 2)
+        live = (r < 1 - 1e-15).to(r.dtype)  # clamp_max, as __call__
+        rc = r.clamp_max(1 - 1e-15)
+        return -0.5 * torch.log1p(-rc), 0.5 * dr * (live / (1.0 - rc)).unsqueeze(-1)
 
 
 def whitening_of(gp) -> NoiseWhitening | None:

@@ -188,6 +188,24 @@ class PartialMoments:
             self.FQ_u = (V[:, keep] * w[keep].sqrt()).T.contiguous()  # (r, U)
         # cross-covariance for the uncertain block: Sigma_u (Sigma_u+Lam_u)^-1 W^T (q ⊙ beta)
         self.Cproj = cov_u @ torch.cholesky_solve(W.T, L1)  # (Du, U)
+        # Everything a call needs that is linear in the known-dims kernel row k_x comes out of one
+        # GEMM k_x @ G, G = [q_u ⊙ beta | F_iu beta_ue | Cproj_du q_u beta_ue] (U × (E + rE + Du E)):
+        # the mean, T = F diag(k_x) beta and C = Cproj diag(q_u k_x) beta, with no (..., r, U)
+        # intermediate (on the viscosity model, 451 candidates: 3.5 ms -> see bench_active)
+        beta = p.beta
+        E = beta.shape[-1]
+        self._r = self.FQ_u.shape[0]
+        # known-dims kernel row as exp(x~ . z~ - |x~|^2/2 - |z~|^2/2) with x~ = (x - c) / l: one
+        # (..., 3) @ (3, U) GEMM instead of a (..., U, Dk) difference tensor (centred on c, the
+        # pseudo-inputs' mean, so that the expansion loses nothing to cancellation: |x~| stays a few
+        # lengthscales at most over the box and the exponent's rounding error ~1e-14)
+        self._zc = self.Zk.mean(0) if self.Zk.shape[0] else torch.zeros(self.Zk.shape[-1], dtype=self.Zk.dtype)
+        zt = (self.Zk - self._zc) / self.lsk  # (U, Dk)
+        self._zt_aug = torch.cat([zt.T, -0.5 * zt.pow(2).sum(-1).unsqueeze(0)], 0)  # (Dk + 1, U)
+        qb = self.q_u.unsqueeze(-1) * beta  # (U, E)
+        G_T = (self.FQ_u.T.unsqueeze(-1) * beta.unsqueeze(-2)).reshape(-1, self._r * E)  # (U, r E)
+        G_C = (self.Cproj.T.unsqueeze(-1) * qb.unsqueeze(-2)).reshape(-1, Du * E)  # (U, Du E)
+        self._G = torch.cat([qb, G_T, G_C], dim=-1)
 
     def __call__(self, x: torch.Tensor) -> Moments:
         """Moments for known inputs ``x`` ``(..., Dk)``; cross_cov is ``(..., Du, E)`` (uncertain block)."""
@@ -195,20 +213,60 @@ class PartialMoments:
         x = as_tensor(x, name="known inputs")
         if x.shape[-1:] != (len(self.k_idx),):
             raise ShapeError(f"known inputs must end in Dk={len(self.k_idx)}; got {tuple(x.shape)}")
-        diff = (x.unsqueeze(-2) - self.Zk) / self.lsk  # (..., U, Dk)
-        kx = torch.exp(-0.5 * diff.pow(2).sum(-1))  # (..., U) normalized kernel over known dims
-        q = self.q_u * kx  # (..., U)
-        mt = q @ p.beta  # (..., E)
-        # T = F diag(kx) beta as (F ⊙ kx) @ beta: one GEMM against beta over all candidates,
-        # not a per-candidate (U, E) product (3× faster at 280 candidates)
-        T = (self.FQ_u * kx.unsqueeze(-2)) @ p.beta  # (..., r, E)
+        xt = (x - self._zc) / self.lsk  # (..., Dk)
+        xt_aug = torch.cat([xt, torch.ones_like(xt[..., :1])], -1)  # (..., Dk + 1)
+        # (..., U) normalized kernel over known dims, exp(-|x~ - z~|^2 / 2) expanded (see __init__)
+        kx = torch.exp((xt_aug @ self._zt_aug - 0.5 * xt.pow(2).sum(-1, keepdim=True)).clamp_max(0.0))
+        E, r = p.output_dim, self._r
+        lin = kx @ self._G  # (..., E + r E + Du E), see __init__
+        mt = lin[..., :E]  # (..., E) = (q_u ⊙ k_x) @ beta
+        T = lin[..., E:E + r * E].unflatten(-1, (r, E))  # (..., r, E) = F diag(k_x) beta
+        C = lin[..., E + r * E:].unflatten(-1, (len(self.u_idx), E))  # (..., Du, E) = Cproj diag(q) beta
         bQb = T.transpose(-1, -2) @ T  # (..., E, E) = beta^T diag(kx) Q_u diag(kx) beta
         trBQ = ((kx @ self.BQ_u) * kx).sum(-1)  # (...,)
-        E = p.output_dim
         eye = torch.eye(E, dtype=kx.dtype)
         S = bQb - mt.unsqueeze(-1) * mt.unsqueeze(-2) + (p.signal_var - trBQ + p.noise_var)[..., None, None] * eye
-        C = (self.Cproj * q.unsqueeze(-2)) @ p.beta  # (..., Du, E) = Cproj diag(q) beta
         return Moments(p.mean_const + mt, symmetrize(S), C)
+
+
+    def jet(self, x: torch.Tensor):
+        """:meth:`__call__` with the derivatives along each known input dim, in closed form.
+
+        For a real-time optimizer: one pass gives the moments and their gradients, without an
+        autograd graph (the graph's bookkeeping cost more than the arithmetic at a few candidates).
+
+        Returns:
+            ``(moments, d_mean, d_cov, d_cross)``: the :class:`Moments` of :meth:`__call__` and their
+            derivatives with respect to ``x[..., d]``, of shapes ``(..., Dk, E)``,
+            ``(..., Dk, E, E)`` and ``(..., Dk, Du, E)``.
+        """
+        p = self.gp.params
+        x = as_tensor(x, name="known inputs")
+        Dk = len(self.k_idx)
+        if x.shape[-1:] != (Dk,):
+            raise ShapeError(f"known inputs must end in Dk={Dk}; got {tuple(x.shape)}")
+        xt = (x - self._zc) / self.lsk  # (..., Dk)
+        xt_aug = torch.cat([xt, torch.ones_like(xt[..., :1])], -1)
+        kx = torch.exp((xt_aug @ self._zt_aug - 0.5 * xt.pow(2).sum(-1, keepdim=True)).clamp_max(0.0))
+        # d k_x / d x_d = k_x (z~_d - x~_d) / l_d
+        dkx = kx.unsqueeze(-2) * (self._zt_aug[:Dk] - xt.unsqueeze(-1)) / self.lsk.unsqueeze(-1)  # (..., Dk, U)
+        E, r, Du = p.output_dim, self._r, len(self.u_idx)
+        lin = torch.cat([kx.unsqueeze(-2), dkx], -2) @ self._G  # (..., 1 + Dk, E + r E + Du E)
+        mt, dmt = lin[..., 0, :E], lin[..., 1:, :E]
+        T = lin[..., 0, E:E + r * E].unflatten(-1, (r, E))  # (..., r, E)
+        dT = lin[..., 1:, E:E + r * E].unflatten(-1, (r, E))  # (..., Dk, r, E)
+        C = lin[..., 0, E + r * E:].unflatten(-1, (Du, E))
+        dC = lin[..., 1:, E + r * E:].unflatten(-1, (Du, E))
+        bQb = T.transpose(-1, -2) @ T
+        X = T.transpose(-1, -2).unsqueeze(-3) @ dT  # (..., Dk, E, E)
+        kB = kx @ self.BQ_u  # (..., U); B ⊙ Q_u is symmetric
+        trBQ = (kB * kx).sum(-1)
+        dtr = 2.0 * (dkx * kB.unsqueeze(-2)).sum(-1)  # (..., Dk)
+        eye = torch.eye(E, dtype=kx.dtype)
+        S = bQb - mt.unsqueeze(-1) * mt.unsqueeze(-2) + (p.signal_var - trBQ + p.noise_var)[..., None, None] * eye
+        mo = mt.unsqueeze(-2).unsqueeze(-1) * dmt.unsqueeze(-2)  # (..., Dk, E, E): mt dmt^T
+        dS = X + X.transpose(-1, -2) - mo - mo.transpose(-1, -2) - dtr[..., None, None] * eye
+        return Moments(p.mean_const + mt, symmetrize(S), C), dmt, dS, dC
 
 
 SERIES_TERMS_MAX = 40  # beyond this many series terms, scalar_belief_moments takes the dense form
