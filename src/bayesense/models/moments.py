@@ -191,8 +191,8 @@ class PartialMoments:
         # Everything a call needs that is linear in the known-dims kernel row k_x comes out of one
         # GEMM k_x @ G, G = [q_u ⊙ beta | F_iu beta_ue | Cproj_du q_u beta_ue] (U × (E + rE + Du E)):
         # the mean, T = F diag(k_x) beta and C = Cproj diag(q_u k_x) beta, with no (..., r, U)
-        # intermediate: with the expanded-square kernel row below, 451 candidates of the viscosity
-        # model took 1.5 ms against 3.5 ms (6.1 ms before both)
+        # intermediate: with the expanded-square kernel row below, a call on 451 candidates of the
+        # viscosity model takes 2.4 ms against 6.1 ms before both (one thread)
         beta = p.beta
         E = beta.shape[-1]
         self._r = self.FQ_u.shape[0]
