@@ -247,6 +247,31 @@ def test_objective_gradient_equals_finite_differences(gp):
     _fd_check(lambda x: obj2(x), x0, float(mi_roundoff_tol(obj2, x0.unsqueeze(0))[0]))
 
 
+
+def _autograd_value_and_grad(obj, x):
+    u = x.clone().requires_grad_(True)
+    v = obj(u)
+    (g,) = torch.autograd.grad(v.sum(), u)
+    return v.detach(), g
+
+
+def test_objective_value_and_grad_equal_autograd(gp):
+    """The closed-form gradient the optimizer steps with equals autograd through ``__call__`` (one
+    closed form differentiated two ways: rounding, relative to the largest derivative per dim),
+    for scalar θ and for a 2-D θ; the value is ``__call__``'s."""
+    g = torch.Generator().manual_seed(5)
+    x = BOX.from_unit(torch.rand(30, 2, generator=g, dtype=F64))
+    x[:2] = torch.tensor([BOX.lower, BOX.upper], dtype=F64)
+    cases = [(InformationObjective(gp, [mu], [[var]]), x) for mu, var in ((1.5, 0.7), (0.3, 0.2), (3.0, 0.01))]
+    gp2 = random_gp_2theta()
+    cases.append((InformationObjective(gp2, [0.2, -0.4], [[0.5, 0.2], [0.2, 0.3]]),
+                  torch.randn(20, 2, generator=g, dtype=F64)))
+    for obj, xs in cases:
+        v_ref, g_ref = _autograd_value_and_grad(obj, xs)
+        v, gr = obj.value_and_grad(xs)
+        torch.testing.assert_close(v, v_ref, rtol=0, atol=0)
+        assert float(((gr - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-8
+
 def test_objective_rejects_bad_beliefs(gp):
     with pytest.raises(NonFiniteError):
         InformationObjective(gp, [float("nan")], [[0.5]])

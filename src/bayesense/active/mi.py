@@ -61,3 +61,28 @@ class InformationObjective:
         """MI ``(...)`` for actions ``x`` ``(..., Dx)`` (model units); differentiable in ``x``."""
         m = self.partial(x)
         return gaussian_mi(self.belief_cov, m.cross_cov, m.cov)
+
+    def value_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        r"""MI and its gradient in ``x``: ``(...)`` and ``(..., Dx)``, in closed form (no autograd graph).
+
+        With :math:`A = S^{-1}C^\top` and :math:`P = \Sigma - C S^{-1} C^\top`,
+        :math:`\partial I = \operatorname{tr}(P^{-1}\,\partial C\,A) - \tfrac12\operatorname{tr}(A P^{-1} A^\top \partial S)`,
+        the derivatives of :math:`C` and :math:`S` from :meth:`~bayesense.models.moments.PartialMoments.jet`.
+        The value is :func:`gaussian_mi`'s. What :func:`~bayesense.active.optimize_action` steps with.
+        """
+        m, _, dS, dC = self.partial.jet(x)  # dS (..., Dx, E, E), dC (..., Dx, Du, E)
+        value = gaussian_mi(self.belief_cov, m.cross_cov, m.cov)
+        C = m.cross_cov  # (..., Du, E)
+        LS = cholesky(m.cov, name="S", warn=False)
+        A = torch.cholesky_solve(C.transpose(-1, -2), LS)  # (..., E, Du)
+        P = self.belief_cov - C @ A  # (..., Du, Du)
+        Du = P.shape[-1]
+        if Du == 1:
+            live = (P[..., 0, 0] > 1e-15 * self.belief_cov[0, 0]).to(P.dtype)  # gaussian_mi's clamp
+            Pinv = (live / P[..., 0, 0].clamp_min(1e-15 * self.belief_cov[0, 0]))[..., None, None]
+        else:
+            Pinv = torch.cholesky_inverse(cholesky(0.5 * (P + P.transpose(-1, -2)), name="posterior cov", warn=False))
+        AP = (A @ Pinv).unsqueeze(-3)  # (..., 1, E, Du)
+        g = ((dC.transpose(-1, -2) * AP).sum((-1, -2))  # tr(P^-1 dC A) = sum(dC^T ⊙ A P^-1)
+             - 0.5 * ((AP @ A.transpose(-1, -2).unsqueeze(-3)) * dS).sum((-1, -2)))
+        return value, g
