@@ -133,7 +133,10 @@ def optimize_action(
     """Maximize ``objective`` over ``box``.
 
     Args:
-        objective: maps actions ``(B, Dx)`` (model units) to values ``(B,)``; differentiable.
+        objective: maps actions ``(B, Dx)`` (model units) to values ``(B,)``; differentiable. If
+            it also has ``value_and_grad(x) -> (values (B,), d values / d x (B, Dx))``, the
+            gradient steps use that (no autograd graph), as the information objectives of
+            :mod:`bayesense.active.mi` and :mod:`bayesense.experiments.viscosity_noise` do.
         box: the action box.
         time_cap_s: hard wall-clock cap (seconds); the best action seen so far is returned when hit.
         grid_points: points per dimension of the coarse scoring grid (an int, or one per dim;
