@@ -197,9 +197,10 @@ class PartialMoments:
         E = beta.shape[-1]
         self._r = self.FQ_u.shape[0]
         # known-dims kernel row as exp(x~ . z~ - |x~|^2/2 - |z~|^2/2) with x~ = (x - c) / l: one
-        # (..., 3) @ (3, U) GEMM instead of a (..., U, Dk) difference tensor (centred on c, the
-        # pseudo-inputs' mean, so that the expansion loses nothing to cancellation: |x~| stays a few
-        # lengthscales at most over the box and the exponent's rounding error ~1e-14)
+        # (..., 3) @ (3, U) GEMM instead of a (..., U, Dk) difference tensor, centred on c, the
+        # pseudo-inputs' mean, to keep the cancellation small: on the viscosity model's 201×201
+        # action grid it differs from the direct form by 2e-14 at most, 2.5e-14 relative where
+        # k > 1e-3 (the exponent's rounding grows with |z~|^2, but a far pseudo-input's k is 0)
         self._zc = self.Zk.mean(0) if self.Zk.shape[0] else torch.zeros(self.Zk.shape[-1], dtype=self.Zk.dtype)
         zt = (self.Zk - self._zc) / self.lsk  # (U, Dk)
         self._zt_aug = torch.cat([zt.T, -0.5 * zt.pow(2).sum(-1).unsqueeze(0)], 0)  # (Dk + 1, U)
@@ -228,7 +229,6 @@ class PartialMoments:
         eye = torch.eye(E, dtype=kx.dtype)
         S = bQb - mt.unsqueeze(-1) * mt.unsqueeze(-2) + (p.signal_var - trBQ + p.noise_var)[..., None, None] * eye
         return Moments(p.mean_const + mt, symmetrize(S), C)
-
 
     def jet(self, x: torch.Tensor):
         """:meth:`__call__` with the derivatives along each known input dim, in closed form.
