@@ -1225,7 +1225,6 @@ class BiasedInformationObjective:
         r = torch.linalg.solve_triangular(L, C, upper=False)[..., 0].pow(2).sum(-1) / self.var_t
         return -0.5 * torch.log1p(-r.clamp_max(1 - 1e-15))
 
-
     def value_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         r""":meth:`__call__` and its gradient in ``x``, ``(...)`` and ``(..., 2)``, in closed form.
 
