@@ -105,6 +105,9 @@ def _per_step(strategies: dict, key: str, ylabel: str, title: str, path: Path) -
         v = r[key]
         ax.semilogy(np.arange(1, len(v) + 1), v, marker="o", ms=3, label=s, color=STRATEGY_COLORS.get(s))
     ax.set_xlabel("step")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # steps are whole numbers
     ax.set_ylabel(ylabel)
     ax.set_title(title)
     ax.legend()
