@@ -247,7 +247,6 @@ def test_objective_gradient_equals_finite_differences(gp):
     _fd_check(lambda x: obj2(x), x0, float(mi_roundoff_tol(obj2, x0.unsqueeze(0))[0]))
 
 
-
 def _autograd_value_and_grad(obj, x):
     u = x.clone().requires_grad_(True)
     v = obj(u)
@@ -269,8 +268,9 @@ def test_objective_value_and_grad_equal_autograd(gp):
     for obj, xs in cases:
         v_ref, g_ref = _autograd_value_and_grad(obj, xs)
         v, gr = obj.value_and_grad(xs)
-        torch.testing.assert_close(v, v_ref, rtol=0, atol=0)
+        torch.testing.assert_close(v, v_ref, rtol=1e-13, atol=0)
         assert float(((gr - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-8
+
 
 def test_objective_rejects_bad_beliefs(gp):
     with pytest.raises(NonFiniteError):

@@ -331,8 +331,8 @@ def test_partial_moments_jet_equals_the_autograd_jacobian(kind, u_idx, eig, monk
     x = 1.5 * torch.randn(7, Dk, generator=g, dtype=F64)
     mo, d_mean, d_cov, d_cross = pm.jet(x)
     ref = pm(x)
-    for a, b in zip(mo, ref, strict=True):
-        torch.testing.assert_close(a, b, rtol=0, atol=0)
+    for a, b in zip(mo, ref, strict=True):  # the same products, batched differently
+        torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-15)
     assert d_mean.shape == (7, Dk, E) and d_cov.shape == (7, Dk, E, E) and d_cross.shape == (7, Dk, Du, E)
     for got, field in ((d_mean, "mean"), (d_cov, "cov"), (d_cross, "cross_cov")):
         J = torch.autograd.functional.jacobian(lambda z, f=field: getattr(pm(z), f), x)  # (7, ..., 7, Dk)
@@ -341,3 +341,24 @@ def test_partial_moments_jet_equals_the_autograd_jacobian(kind, u_idx, eig, monk
         assert float((got - per).abs().max()) <= 1e-10 * float(per.abs().max())
     with pytest.raises(ShapeError):
         pm.jet(torch.zeros(3, Dk + 1, dtype=F64))
+
+
+def test_partial_moments_with_every_dim_uncertain():
+    """Dk = 0 (no known inputs): the moments are the full moments at the belief, and ``jet`` has
+    no derivatives to give."""
+    D, E = 2, 3
+    gp = random_gp(D, E, "fitc", True, seed=23)
+    mean = torch.tensor([0.1, -0.3], dtype=F64)
+    cov = torch.tensor([[0.3, 0.05], [0.05, 0.2]], dtype=F64)
+    pm = gp.partial_moments(mean, cov, [0, 1])
+    x = torch.zeros(4, 0, dtype=F64)
+    out = pm(x)
+    ref = gp.moments(mean, cov)
+    tol = roundoff_scale(gp, mean, cov)
+    assert out.mean.shape == (4, E) and out.cross_cov.shape == (4, D, E)
+    assert float((out.mean - ref.mean).abs().max()) <= tol
+    assert float((out.cov - ref.cov).abs().max()) <= tol
+    assert float((out.cross_cov - ref.cross_cov).abs().max()) <= tol
+    mo, d_mean, d_cov, d_cross = pm.jet(x)
+    assert d_mean.shape == (4, 0, E) and d_cov.shape == (4, 0, E, E) and d_cross.shape == (4, 0, D, E)
+    torch.testing.assert_close(mo.cov, out.cov, rtol=1e-13, atol=1e-15)

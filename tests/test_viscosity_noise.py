@@ -13,6 +13,8 @@ References:
 
 from __future__ import annotations
 
+import copy
+import dataclasses
 import functools
 import math
 
@@ -587,7 +589,7 @@ def test_objective_value_and_grad_equal_autograd(kind, history):
         # C[k, i, l, j] = C[l, j, k, i] that the closed form relies on
         CK, E = obj.C_bb.shape[0], obj.E
         # (positive semidefinite, so that S stays positive definite)
-        A = torch.randn(CK * E, CK * E, generator=gen, dtype=F64) / CK * E
+        A = torch.randn(CK * E, CK * E, generator=gen, dtype=F64) / (CK * E)
         R = (A @ A.T).reshape(CK, E * CK * E)  # rows (k, i), columns (l, j) -> (k, (i, l, j))
         obj.C_bb = obj.C_bb + 0.1 * float(obj.C_bb.abs().max()) * R
         u = x.clone().requires_grad_(True)
@@ -596,3 +598,27 @@ def test_objective_value_and_grad_equal_autograd(kind, history):
         v, g = obj.value_and_grad(x)
         torch.testing.assert_close(v, v_ref.detach(), rtol=1e-12, atol=1e-15)
         assert float(((g - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-8
+
+
+
+def test_objective_value_and_grad_where_the_discrepancy_field_is_zero():
+    """The fitted discrepancy field is clipped at 0, so it can vanish over part of the box. There
+    the closed form takes torch's convention for clamp_min(0) (the gradient passes at 0): on the
+    edge of the zero region it equals autograd, inside it both give the flat field's 0."""
+    base = _toy_biased_gp("grasp+discrepancy")
+    bias = GraspBias.from_meta(base.meta["grasp_bias"], 3)
+    fn, an = bias.disc_scale.f_nodes, bias.disc_scale.a_nodes
+    var = bias.disc_scale.var.clone()
+    var[fn <= 0.5] = 0.0  # zero for f <= 0.5 Hz, rising after
+    gp = copy.copy(base)  # the toy model is cached for the other tests: change a copy's meta only
+    gp.meta = {**base.meta,
+               "grasp_bias": dataclasses.replace(bias, disc_scale=ScaleField(fn, an, var)).to_meta()}
+    obj = RunBelief(gp, (1.5, 0.6)).objective()
+    x = torch.tensor([[0.5, 0.0], [0.5, 12.0], [0.4, -3.0], [0.7, 5.0]], dtype=F64)
+    u = x.clone().requires_grad_(True)
+    v_ref = obj(u)
+    (g_ref,) = torch.autograd.grad(v_ref.sum(), u)
+    v, g = obj.value_and_grad(x)
+    torch.testing.assert_close(v, v_ref.detach(), rtol=1e-12, atol=1e-15)
+    assert torch.isfinite(g).all()
+    assert float(((g - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-8

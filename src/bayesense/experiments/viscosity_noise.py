@@ -1246,7 +1246,7 @@ class BiasedInformationObjective:
                 dvx.append(None)
                 continue
             v, g = comp.scale.at_with_grad(x)
-            pos = (v > 0).to(v.dtype)  # clamp_min(0), as __call__
+            pos = (v >= 0).to(v.dtype)  # clamp_min(0), as __call__ (torch passes the gradient at 0)
             vx.append(v.clamp_min(0))
             dvx.append(g * pos.unsqueeze(-1))
         P_bb = self.floor + sum(cn if v is None else v[..., None, None] * cn

@@ -216,7 +216,7 @@ class PartialMoments:
         if x.shape[-1:] != (len(self.k_idx),):
             raise ShapeError(f"known inputs must end in Dk={len(self.k_idx)}; got {tuple(x.shape)}")
         xt = (x - self._zc) / self.lsk  # (..., Dk)
-        xt_aug = torch.cat([xt, torch.ones_like(xt[..., :1])], -1)  # (..., Dk + 1)
+        xt_aug = torch.cat([xt, torch.ones(*xt.shape[:-1], 1, dtype=xt.dtype)], -1)  # (..., Dk + 1)
         # (..., U) normalized kernel over known dims, exp(-|x~ - z~|^2 / 2) expanded (see __init__)
         kx = torch.exp((xt_aug @ self._zt_aug - 0.5 * xt.pow(2).sum(-1, keepdim=True)).clamp_max(0.0))
         E, r = p.output_dim, self._r
@@ -247,7 +247,7 @@ class PartialMoments:
         if x.shape[-1:] != (Dk,):
             raise ShapeError(f"known inputs must end in Dk={Dk}; got {tuple(x.shape)}")
         xt = (x - self._zc) / self.lsk  # (..., Dk)
-        xt_aug = torch.cat([xt, torch.ones_like(xt[..., :1])], -1)
+        xt_aug = torch.cat([xt, torch.ones(*xt.shape[:-1], 1, dtype=xt.dtype)], -1)
         kx = torch.exp((xt_aug @ self._zt_aug - 0.5 * xt.pow(2).sum(-1, keepdim=True)).clamp_max(0.0))
         # d k_x / d x_d = k_x (z~_d - x~_d) / l_d
         dkx = kx.unsqueeze(-2) * (self._zt_aug[:Dk] - xt.unsqueeze(-1)) / self.lsk.unsqueeze(-1)  # (..., Dk, U)
