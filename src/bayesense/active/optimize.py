@@ -136,7 +136,9 @@ def optimize_action(
         objective: maps actions ``(B, Dx)`` (model units) to values ``(B,)``; differentiable. If
             it also has ``value_and_grad(x) -> (values (B,), d values / d x (B, Dx))``, the
             gradient steps use that (no autograd graph), as the information objectives of
-            :mod:`bayesense.active.mi` and :mod:`bayesense.experiments.viscosity_noise` do.
+            :mod:`bayesense.active.mi` and :mod:`bayesense.experiments.viscosity_noise` do; it
+            must agree with ``objective(x)`` (a subclass that overrides ``__call__`` overrides
+            it too).
         box: the action box.
         time_cap_s: hard wall-clock cap (seconds); the best action seen so far is returned when hit.
         grid_points: points per dimension of the coarse scoring grid (an int, or one per dim;
