@@ -232,35 +232,31 @@ class ScaleField:
     a_nodes: torch.Tensor
     var: torch.Tensor  # (nf, na), >= 0
 
-    def at(self, x: torch.Tensor) -> torch.Tensor:
-        """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""
-        def locate(nodes, v):
-            lo, hi, n = float(nodes[0]), float(nodes[-1]), nodes.numel()
-            v = v.clamp(lo, hi)
-            i = torch.floor((v.detach() - lo) * ((n - 1) / (hi - lo))).long().clamp(0, n - 2)
-            return i, (v - nodes[i]) / (nodes[i + 1] - nodes[i])
-
-        i, u = locate(self.f_nodes, x[..., 0])
-        j, w = locate(self.a_nodes, x[..., 1])
-        V = self.var
-        return ((1 - u) * (1 - w) * V[i, j] + u * (1 - w) * V[i + 1, j] + (1 - u) * w * V[i, j + 1]
-                + u * w * V[i + 1, j + 1])
-
-    def at_with_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`at` and its gradient in ``x``, ``(...)`` and ``(..., 2)`` (zero across a clamped side,
-        as autograd gives: torch's clamp passes the gradient on its bounds, not beyond them)."""
+    def _cell(self, x: torch.Tensor):
+        """The corner values of the cell holding ``x`` (clamped to the node range), the fractional
+        position (u, w) in it, and du/dx_f, dw/dx_φ (0 beyond a clamped side, as torch's clamp:
+        the gradient passes on its bounds, not beyond them)."""
         def locate(nodes, v):
             lo, hi, n = float(nodes[0]), float(nodes[-1]), nodes.numel()
             inside = ((v >= lo) & (v <= hi)).to(v.dtype)
             v = v.clamp(lo, hi)
-            i = torch.floor((v - lo) * ((n - 1) / (hi - lo))).long().clamp(0, n - 2)
+            i = torch.floor((v.detach() - lo) * ((n - 1) / (hi - lo))).long().clamp(0, n - 2)
             step = nodes[i + 1] - nodes[i]
             return i, (v - nodes[i]) / step, inside / step
 
         i, u, du = locate(self.f_nodes, x[..., 0])
         j, w, dw = locate(self.a_nodes, x[..., 1])
         V = self.var
-        v00, v10, v01, v11 = V[i, j], V[i + 1, j], V[i, j + 1], V[i + 1, j + 1]
+        return (V[i, j], V[i + 1, j], V[i, j + 1], V[i + 1, j + 1]), u, w, du, dw
+
+    def at(self, x: torch.Tensor) -> torch.Tensor:
+        """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""
+        (v00, v10, v01, v11), u, w, _, _ = self._cell(x)
+        return (1 - u) * (1 - w) * v00 + u * (1 - w) * v10 + (1 - u) * w * v01 + u * w * v11
+
+    def at_with_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """:meth:`at` and its gradient in ``x``: ``(...)`` and ``(..., 2)``."""
+        (v00, v10, v01, v11), u, w, du, dw = self._cell(x)
         val = (1 - u) * (1 - w) * v00 + u * (1 - w) * v10 + (1 - u) * w * v01 + u * w * v11
         gf = ((1 - w) * (v10 - v00) + w * (v11 - v01)) * du
         ga = ((1 - u) * (v01 - v00) + u * (v11 - v10)) * dw
@@ -316,27 +312,27 @@ class OffsetComponent:
     def var_at(self, x: torch.Tensor) -> torch.Tensor:
         return torch.ones(x.shape[:-1], dtype=F64) if self.scale is None else self.scale.at(x)
 
+    def _mixture(self):
+        """``[(weight, ℓ²), …]``: ρ = Σ weight · SE(ℓ)."""
+        out = [(1.0 - self.long_share, torch.as_tensor(self.lengthscale, dtype=F64).pow(2))]
+        if self.long_share > 0:
+            out.append((self.long_share, torch.as_tensor(self.long_lengthscale, dtype=F64).pow(2)))
+        return out
+
     def corr(self, x: torch.Tensor, X: torch.Tensor) -> torch.Tensor:
         """Correlation ρ(x, X) of the offsets (before the scale), broadcast over the last dim."""
-        k = torch.exp(-0.5 * ((x - X) / torch.as_tensor(self.lengthscale, dtype=F64)).pow(2).sum(-1))
-        if self.long_share > 0:
-            k2 = torch.exp(-0.5 * ((x - X) / torch.as_tensor(self.long_lengthscale, dtype=F64)).pow(2).sum(-1))
-            k = (1.0 - self.long_share) * k + self.long_share * k2
-        return k
+        d2 = (x - X).pow(2)
+        return sum(wt * torch.exp(-0.5 * (d2 / l2).sum(-1)) for wt, l2 in self._mixture())
 
     def corr_with_grad(self, x: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`corr` for ``x`` ``(..., 1, 2)`` against ``X`` ``(K, 2)``, and its gradient in ``x``:
         ``(..., K)`` and ``(..., 2, K)``."""
         d = x - X  # (..., K, 2)
-        ls2 = torch.as_tensor(self.lengthscale, dtype=F64).pow(2)
-        k = torch.exp(-0.5 * (d.pow(2) / ls2).sum(-1))
-        g = -k.unsqueeze(-2) * (d / ls2).transpose(-1, -2)  # (..., 2, K)
-        if self.long_share > 0:
-            ll2 = torch.as_tensor(self.long_lengthscale, dtype=F64).pow(2)
-            k2 = torch.exp(-0.5 * (d.pow(2) / ll2).sum(-1))
-            g2 = -k2.unsqueeze(-2) * (d / ll2).transpose(-1, -2)
-            k = (1.0 - self.long_share) * k + self.long_share * k2
-            g = (1.0 - self.long_share) * g + self.long_share * g2
+        k = g = 0.0
+        for wt, l2 in self._mixture():
+            kc = wt * torch.exp(-0.5 * (d.pow(2) / l2).sum(-1))
+            k = k + kc
+            g = g - kc.unsqueeze(-2) * (d / l2).transpose(-1, -2)  # (..., 2, K)
         return k, g
 
     def corr_np(self, x: np.ndarray, X: np.ndarray) -> np.ndarray:
@@ -1196,34 +1192,7 @@ class BiasedInformationObjective:
         return self.actions
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E) = Cov[u, f]
-        C_tf = m.cross_cov[..., 0, :] * self.shrink  # (..., E) Cov[θ, f]
-        # K(x, x) + the new action's nugget, OFFSET_NUGGET tr K(x, x) / E + NUGGET_FLOOR, folded into
-        # the components' matrices (one product per component); each scale field looked up once
-        vx = [None if comp.scale is None else comp.scale.at(x).clamp_min(0) for comp in self.comps]
-        P_bb = self.floor + sum(cn if v is None else v[..., None, None] * cn
-                                for v, cn in zip(vx, self.cov_nug, strict=True))
-        if self.K:
-            a = []
-            for c, comp in enumerate(self.comps):
-                p = comp.corr(x.unsqueeze(-2), self.actions)  # (..., K)
-                if vx[c] is not None:
-                    p = p * vx[c].sqrt().unsqueeze(-1) * self.sX[c]
-                a.append(p)
-            a = torch.cat(a, dim=-1)  # (..., C K)
-            P_tb = a @ self.C_tb  # (..., E)
-            CK = a.shape[-1]
-            T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)  # Σ_k a_k C[k, i, l, j]
-            # Σ_l T[i, l, j] a_l as a batched product (einsum's path planning cost more than the sum)
-            P_bb = P_bb + (a[..., None, None, :] @ T).squeeze(-2)
-        else:
-            P_tb = torch.zeros_like(C_tf)
-        K = P_tb.unsqueeze(-1) * (C_tf / self.var_t).unsqueeze(-2)  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
-        S = m.cov + self.adjust + P_bb + K + K.transpose(-1, -2)
-        C = (C_tf + P_tb).unsqueeze(-1)  # (..., E, 1)
-        L = cholesky(0.5 * (S + S.transpose(-1, -2)), name="S", warn=False)
-        r = torch.linalg.solve_triangular(L, C, upper=False)[..., 0].pow(2).sum(-1) / self.var_t
-        return -0.5 * torch.log1p(-r.clamp_max(1 - 1e-15))
+        return self._evaluate(x, grad=False)[0]
 
     def value_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         r""":meth:`__call__` and its gradient in ``x``, ``(...)`` and ``(..., 2)``, in closed form.
@@ -1236,68 +1205,92 @@ class BiasedInformationObjective:
         at the optimizer's six starts its bookkeeping took more time than the arithmetic. Checked
         against autograd through :meth:`__call__` in ``tests/test_viscosity_noise.py``.
         """
-        m, _, dS_f, dC_f = self.partial.jet(x)  # dS_f (..., 2, E, E), dC_f (..., 2, 1, E)
-        C_tf = m.cross_cov[..., 0, :] * self.shrink  # (..., E)
-        dC_tf = dC_f[..., 0, :] * self.shrink  # (..., 2, E)
+        return self._evaluate(x, grad=True)
+
+    def _evaluate(self, x: torch.Tensor, grad: bool):
+        """The MI at ``x``, and with ``grad`` its gradient (else None); each derivative ``d…`` is
+        the quantity of the same name differentiated along the action dims (a leading ``2`` axis)."""
+        if grad:
+            m, _, dS_f, dC_f = self.partial.jet(x)  # dS_f (..., 2, E, E), dC_f (..., 2, 1, E)
+            dC_tf = dC_f[..., 0, :] * self.shrink  # (..., 2, E)
+        else:
+            m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E) = Cov[u, f]
+        C_tf = m.cross_cov[..., 0, :] * self.shrink  # (..., E) Cov[θ, f]
+        # K(x, x) + the new action's nugget, OFFSET_NUGGET tr K(x, x) / E + NUGGET_FLOOR, folded into
+        # the components' matrices (one product per component); each scale field looked up once
         vx, dvx = [], []
         for comp in self.comps:
             if comp.scale is None:
                 vx.append(None)
                 dvx.append(None)
-                continue
-            v, g = comp.scale.at_with_grad(x)
-            pos = (v >= 0).to(v.dtype)  # clamp_min(0), as __call__ (torch passes the gradient at 0)
-            vx.append(v.clamp_min(0))
-            dvx.append(g * pos.unsqueeze(-1))
+            elif grad:
+                v, g = comp.scale.at_with_grad(x)
+                dvx.append(g * (v >= 0).to(v.dtype).unsqueeze(-1))  # clamp_min(0): passes at 0, as torch's
+                vx.append(v.clamp_min(0))
+            else:
+                vx.append(comp.scale.at(x).clamp_min(0))
         P_bb = self.floor + sum(cn if v is None else v[..., None, None] * cn
                                 for v, cn in zip(vx, self.cov_nug, strict=True))
-        dP_bb = sum(g[..., None, None] * cn for g, cn in zip(dvx, self.cov_nug, strict=True) if g is not None)
-        if not torch.is_tensor(dP_bb):
+        if grad:
             dP_bb = torch.zeros(*x.shape, self.E, self.E, dtype=F64)
+            for g, cn in zip(dvx, self.cov_nug, strict=True):
+                if g is not None:
+                    dP_bb = dP_bb + g[..., None, None] * cn
         if self.K:
             a, da = [], []
             for c, comp in enumerate(self.comps):
-                p, dp = comp.corr_with_grad(x.unsqueeze(-2), self.actions)  # (..., K), (..., 2, K)
+                if grad:
+                    p, dp = comp.corr_with_grad(x.unsqueeze(-2), self.actions)  # (..., K), (..., 2, K)
+                else:
+                    p = comp.corr(x.unsqueeze(-2), self.actions)  # (..., K)
                 if vx[c] is not None:
                     sv = vx[c].sqrt()
-                    # d sqrt(v) = dv / (2 sqrt v); 0 where v = 0 (autograd would give NaN there)
-                    dsv = torch.where((sv > 0).unsqueeze(-1), 0.5 * dvx[c] / sv.clamp_min(1e-300).unsqueeze(-1),
-                                      torch.zeros_like(dvx[c]))
-                    dp = (dp * sv[..., None, None] + p.unsqueeze(-2) * dsv.unsqueeze(-1)) * self.sX[c]
+                    if grad:
+                        # d sqrt(v) = dv / (2 sqrt v); 0 where v = 0 (autograd would give NaN there)
+                        dsv = torch.where((sv > 0).unsqueeze(-1), 0.5 * dvx[c] / sv.clamp_min(1e-300).unsqueeze(-1),
+                                          torch.zeros_like(dvx[c]))
+                        dp = (dp * sv[..., None, None] + p.unsqueeze(-2) * dsv.unsqueeze(-1)) * self.sX[c]
                     p = p * sv.unsqueeze(-1) * self.sX[c]
                 a.append(p)
-                da.append(dp)
-            a = torch.cat(a, dim=-1)  # (..., CK)
-            da = torch.cat(da, dim=-1)  # (..., 2, CK)
+                if grad:
+                    da.append(dp)
+            a = torch.cat(a, dim=-1)  # (..., C K)
             P_tb = a @ self.C_tb  # (..., E)
-            dP_tb = da @ self.C_tb  # (..., 2, E)
             CK = a.shape[-1]
-            T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)
+            T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)  # Σ_k a_k C[k, i, l, j]
+            # Σ_l T[i, l, j] a_l as a batched product (einsum's path planning cost more than the sum)
             P_bb = P_bb + (a[..., None, None, :] @ T).squeeze(-2)
-            # d(a^T C a) = Z + Z^T with Z_ij = Σ_l da_l T[i, l, j], since C[k, i, l, j] = C[l, j, k, i]
-            Z = (da[..., :, None, None, :] @ T.unsqueeze(-4)).squeeze(-2)  # (..., 2, E, E)
-            dP_bb = dP_bb + Z + Z.transpose(-1, -2)
+            if grad:
+                da = torch.cat(da, dim=-1)  # (..., 2, C K)
+                dP_tb = da @ self.C_tb  # (..., 2, E)
+                # d(a^T C a) = Z + Z^T with Z_ij = Σ_l da_l T[i, l, j], since C[k, i, l, j] = C[l, j, k, i]
+                Z = (da[..., :, None, None, :] @ T.unsqueeze(-4)).squeeze(-2)  # (..., 2, E, E)
+                dP_bb = dP_bb + Z + Z.transpose(-1, -2)
         else:
             P_tb = torch.zeros_like(C_tf)
-            dP_tb = torch.zeros_like(dC_tf)
+            if grad:
+                dP_tb = torch.zeros_like(dC_tf)
         vt = self.var_t
-        K = P_tb.unsqueeze(-1) * (C_tf / vt).unsqueeze(-2)
+        K = P_tb.unsqueeze(-1) * (C_tf / vt).unsqueeze(-2)  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
+        S = m.cov + self.adjust + P_bb + K + K.transpose(-1, -2)
+        C = C_tf + P_tb  # (..., E)
+        L = cholesky(0.5 * (S + S.transpose(-1, -2)), name="S", warn=False)
+        z = torch.linalg.solve_triangular(L, C.unsqueeze(-1), upper=False)  # (..., E, 1)
+        r = z[..., 0].pow(2).sum(-1) / vt
+        rc = r.clamp_max(1 - 1e-15)
+        value = -0.5 * torch.log1p(-rc)
+        if not grad:
+            return value, None
         dK = (dP_tb.unsqueeze(-1) * (C_tf / vt)[..., None, None, :]
               + P_tb[..., None, :, None] * (dC_tf / vt).unsqueeze(-2))  # (..., 2, E, E)
-        S = m.cov + self.adjust + P_bb + K + K.transpose(-1, -2)
         dS = dS_f + dP_bb + dK + dK.transpose(-1, -2)
-        dS = 0.5 * (dS + dS.transpose(-1, -2))
-        C = C_tf + P_tb  # (..., E)
         dC = dC_tf + dP_tb  # (..., 2, E)
-        L = cholesky(0.5 * (S + S.transpose(-1, -2)), name="S", warn=False)
-        w = torch.cholesky_solve(C.unsqueeze(-1), L)  # (..., E, 1)
-        r = (C.unsqueeze(-2) @ w)[..., 0, 0] / vt
-        wv = w[..., 0]  # (..., E)
+        w = torch.linalg.solve_triangular(L.transpose(-1, -2), z, upper=True)  # (..., E, 1) S^-1 C
+        wv = w[..., 0]
         dr = (2.0 * (dC * wv.unsqueeze(-2)).sum(-1)
               - (wv.unsqueeze(-2).unsqueeze(-2) @ dS @ w.unsqueeze(-3))[..., 0, 0]) / vt  # (..., 2)
-        live = (r < 1 - 1e-15).to(r.dtype)  # clamp_max, as __call__
-        rc = r.clamp_max(1 - 1e-15)
-        return -0.5 * torch.log1p(-rc), 0.5 * dr * (live / (1.0 - rc)).unsqueeze(-1)
+        live = (r < 1 - 1e-15).to(r.dtype)  # clamp_max
+        return value, 0.5 * dr * (live / (1.0 - rc)).unsqueeze(-1)
 
 
 def whitening_of(gp) -> NoiseWhitening | None:

@@ -211,24 +211,7 @@ class PartialMoments:
 
     def __call__(self, x: torch.Tensor) -> Moments:
         """Moments for known inputs ``x`` ``(..., Dk)``; cross_cov is ``(..., Du, E)`` (uncertain block)."""
-        p = self.gp.params
-        x = as_tensor(x, name="known inputs")
-        if x.shape[-1:] != (len(self.k_idx),):
-            raise ShapeError(f"known inputs must end in Dk={len(self.k_idx)}; got {tuple(x.shape)}")
-        xt = (x - self._zc) / self.lsk  # (..., Dk)
-        xt_aug = torch.cat([xt, torch.ones(*xt.shape[:-1], 1, dtype=xt.dtype)], -1)  # (..., Dk + 1)
-        # (..., U) normalized kernel over known dims, exp(-|x~ - z~|^2 / 2) expanded (see __init__)
-        kx = torch.exp((xt_aug @ self._zt_aug - 0.5 * xt.pow(2).sum(-1, keepdim=True)).clamp_max(0.0))
-        E, r = p.output_dim, self._r
-        lin = kx @ self._G  # (..., E + r E + Du E), see __init__
-        mt = lin[..., :E]  # (..., E) = (q_u ⊙ k_x) @ beta
-        T = lin[..., E:E + r * E].unflatten(-1, (r, E))  # (..., r, E) = F diag(k_x) beta
-        C = lin[..., E + r * E:].unflatten(-1, (len(self.u_idx), E))  # (..., Du, E) = Cproj diag(q) beta
-        bQb = T.transpose(-1, -2) @ T  # (..., E, E) = beta^T diag(kx) Q_u diag(kx) beta
-        trBQ = ((kx @ self.BQ_u) * kx).sum(-1)  # (...,)
-        eye = torch.eye(E, dtype=kx.dtype)
-        S = bQb - mt.unsqueeze(-1) * mt.unsqueeze(-2) + (p.signal_var - trBQ + p.noise_var)[..., None, None] * eye
-        return Moments(p.mean_const + mt, symmetrize(S), C)
+        return self._evaluate(x, grad=False)[0]
 
     def jet(self, x: torch.Tensor):
         """:meth:`__call__` with the derivatives along each known input dim, in closed form.
@@ -241,33 +224,43 @@ class PartialMoments:
             derivatives with respect to ``x[..., d]``, of shapes ``(..., Dk, E)``,
             ``(..., Dk, E, E)`` and ``(..., Dk, Du, E)``.
         """
+        return self._evaluate(x, grad=True)
+
+    def _evaluate(self, x: torch.Tensor, grad: bool):
         p = self.gp.params
         x = as_tensor(x, name="known inputs")
         Dk = len(self.k_idx)
         if x.shape[-1:] != (Dk,):
             raise ShapeError(f"known inputs must end in Dk={Dk}; got {tuple(x.shape)}")
         xt = (x - self._zc) / self.lsk  # (..., Dk)
-        xt_aug = torch.cat([xt, torch.ones(*xt.shape[:-1], 1, dtype=xt.dtype)], -1)
+        xt_aug = torch.cat([xt, torch.ones(*xt.shape[:-1], 1, dtype=xt.dtype)], -1)  # (..., Dk + 1)
+        # (..., U) normalized kernel over known dims, exp(-|x~ - z~|^2 / 2) expanded (see __init__)
         kx = torch.exp((xt_aug @ self._zt_aug - 0.5 * xt.pow(2).sum(-1, keepdim=True)).clamp_max(0.0))
-        # d k_x / d x_d = k_x (z~_d - x~_d) / l_d
-        dkx = kx.unsqueeze(-2) * (self._zt_aug[:Dk] - xt.unsqueeze(-1)) / self.lsk.unsqueeze(-1)  # (..., Dk, U)
+        rows = kx.unsqueeze(-2)  # (..., 1, U)
+        if grad:  # d k_x / d x_d = k_x (z~_d - x~_d) / l_d
+            dkx = kx.unsqueeze(-2) * (self._zt_aug[:Dk] - xt.unsqueeze(-1)) / self.lsk.unsqueeze(-1)  # (..., Dk, U)
+            rows = torch.cat([rows, dkx], -2)
         E, r, Du = p.output_dim, self._r, len(self.u_idx)
-        lin = torch.cat([kx.unsqueeze(-2), dkx], -2) @ self._G  # (..., 1 + Dk, E + r E + Du E)
-        mt, dmt = lin[..., 0, :E], lin[..., 1:, :E]
-        T = lin[..., 0, E:E + r * E].unflatten(-1, (r, E))  # (..., r, E)
-        dT = lin[..., 1:, E:E + r * E].unflatten(-1, (r, E))  # (..., Dk, r, E)
-        C = lin[..., 0, E + r * E:].unflatten(-1, (Du, E))
-        dC = lin[..., 1:, E + r * E:].unflatten(-1, (Du, E))
-        bQb = T.transpose(-1, -2) @ T
-        X = T.transpose(-1, -2).unsqueeze(-3) @ dT  # (..., Dk, E, E)
+        lin = rows @ self._G  # (..., 1 [+ Dk], E + r E + Du E), see __init__
+        mt = lin[..., 0, :E]  # (..., E) = (q_u ⊙ k_x) @ beta
+        T = lin[..., 0, E:E + r * E].unflatten(-1, (r, E))  # (..., r, E) = F diag(k_x) beta
+        C = lin[..., 0, E + r * E:].unflatten(-1, (Du, E))  # (..., Du, E) = Cproj diag(q) beta
+        bQb = T.transpose(-1, -2) @ T  # (..., E, E) = beta^T diag(kx) Q_u diag(kx) beta
         kB = kx @ self.BQ_u  # (..., U); B ⊙ Q_u is symmetric
-        trBQ = (kB * kx).sum(-1)
-        dtr = 2.0 * (dkx * kB.unsqueeze(-2)).sum(-1)  # (..., Dk)
+        trBQ = (kB * kx).sum(-1)  # (...,)
         eye = torch.eye(E, dtype=kx.dtype)
         S = bQb - mt.unsqueeze(-1) * mt.unsqueeze(-2) + (p.signal_var - trBQ + p.noise_var)[..., None, None] * eye
-        mo = mt.unsqueeze(-2).unsqueeze(-1) * dmt.unsqueeze(-2)  # (..., Dk, E, E): mt dmt^T
-        dS = X + X.transpose(-1, -2) - mo - mo.transpose(-1, -2) - dtr[..., None, None] * eye
-        return Moments(p.mean_const + mt, symmetrize(S), C), dmt, dS, dC
+        mo = Moments(p.mean_const + mt, symmetrize(S), C)
+        if not grad:
+            return mo, None, None, None
+        dmt = lin[..., 1:, :E]  # (..., Dk, E)
+        dT = lin[..., 1:, E:E + r * E].unflatten(-1, (r, E))  # (..., Dk, r, E)
+        dC = lin[..., 1:, E + r * E:].unflatten(-1, (Du, E))  # (..., Dk, Du, E)
+        X = T.transpose(-1, -2).unsqueeze(-3) @ dT  # (..., Dk, E, E)
+        dtr = 2.0 * (dkx * kB.unsqueeze(-2)).sum(-1)  # (..., Dk)
+        md = mt.unsqueeze(-2).unsqueeze(-1) * dmt.unsqueeze(-2)  # (..., Dk, E, E): mt dmt^T
+        dS = X + X.transpose(-1, -2) - md - md.transpose(-1, -2) - dtr[..., None, None] * eye
+        return mo, dmt, dS, dC
 
 
 SERIES_TERMS_MAX = 40  # beyond this many series terms, scalar_belief_moments takes the dense form
