@@ -1,10 +1,12 @@
 """Coverage and MSE of the viscosity estimator on viscosities outside the training set.
 
     python benchmarks/viscosity_unseen.py [--model DIR] [--strategies active,random,frequency]
-                                          [--seeds 9001,9002] [--out out/viscosity_unseen.json]
+                                          [--seeds 9001,9002] [--viscosities 2,5,...]
+                                          [--out out/viscosity_unseen.json]
 
 Glycerol–water mixes at 2, 5, 15, 30, 60, 250, 600 cSt (densities from the Dow table) plus the
-training viscosities 1, 120 and 1200 cSt, 20 steps each, one run per seed; prints per strategy the
+training viscosities 1, 120 and 1200 cSt (``--viscosities`` for others), 20 steps each, one run per
+seed; prints per strategy the
 MSE of the final posterior mean (log10 cSt), the 95 % interval coverage and every run's error.
 """
 
@@ -29,17 +31,20 @@ def main() -> None:
     ap.add_argument("--model", default=None)
     ap.add_argument("--strategies", default="active,random,frequency")
     ap.add_argument("--seeds", default="9001,9002")
+    ap.add_argument("--viscosities", default=",".join(str(v) for v in VISCOSITIES),
+                    help="comma-separated viscosities (cSt) to run")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--out", default="out/viscosity_unseen.json")
     a = ap.parse_args()
     torch.set_num_threads(1)
     gp = V.load_sensor_model(a.model)
     seeds = [int(s) for s in a.seeds.split(",")]
+    viscosities = [float(v) for v in a.viscosities.split(",")]
     result = {}
     for strat in a.strategies.split(","):
         rows = []
         t0 = time.time()
-        for c in VISCOSITIES:
+        for c in viscosities:
             for sd in seeds:
                 r = V.run_estimation(gp, c, strat, a.steps, sd * 7 + int(c), time_cap_s=0.3)
                 err = r.final.mean - r.true_log10_cst
@@ -50,7 +55,7 @@ def main() -> None:
         cov = float(np.mean([r["covered"] for r in rows]))
         result[strat] = {"mse_final": float(np.mean(e**2)), "coverage_95": cov, "runs": rows}
         print(f"{strat}: MSE {np.mean(e**2):.3f}  coverage {cov:.2f}  ({len(rows)} runs, {time.time() - t0:.0f} s)")
-        for c in VISCOSITIES:
+        for c in viscosities:
             sel = [r for r in rows if r["viscosity_cst"] == c]
             print(f"   {c:6g} cSt  errors {[round(r['error'], 2) for r in sel]}  sd {[round(r['sd'], 2) for r in sel]}")
     Path(a.out).parent.mkdir(parents=True, exist_ok=True)

@@ -38,6 +38,7 @@ from bayesense.active import (
     gaussian_mi,
     make_strategy,
     optimize_action,
+    scoring_grid_for,
 )
 from bayesense.active.optimize import _start_indices
 from bayesense.errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
@@ -404,6 +405,68 @@ def test_optimize_matches_torch_adam():
         with torch.no_grad():
             u.clamp_(0.0, 1.0)
     assert res.value == pytest.approx(best, rel=1e-12)
+
+
+def test_optimize_halving_climbs_a_crest_narrower_than_a_step():
+    """A crest 0.006 wide (0.6 of Adam's first steps), slanted across both dims and rising along
+    its length to 1.3 at (0.73, 1): with a fixed step the starts oscillate across it and the
+    search stalls below 99 % of the maximum; one halving of the step on the stall (the default)
+    reaches 99.5 %."""
+    box = ActionBox((0.0, 0.0), (1.0, 1.0))
+
+    def f(x):
+        d = x[..., 0] - 0.43 - 0.3 * x[..., 1]
+        return (0.3 * torch.exp(-(d / 0.1) ** 2) + torch.exp(-(d / 0.006) ** 2)) * (0.8 + 0.2 * x[..., 1])
+
+    top = 1.3
+    fixed = optimize_action(f, box, grid_points=(9, 5), halvings=0, time_cap_s=math.inf)
+    halved = optimize_action(f, box, grid_points=(9, 5), time_cap_s=math.inf)
+    assert fixed.value < 0.99 * top  # the stall the halving is for
+    assert halved.value >= 0.995 * top
+    assert halved.value <= top * (1 + 1e-12) and halved.iterations > fixed.iterations
+
+
+def test_scoring_grid_aligns_with_evenly_spaced_crease_nodes(gp):
+    """With the nodes of a piecewise-linear field, each dim gets the smallest size >= the
+    lengthscale rule's whose points include every node; uneven or partial node sets are ignored."""
+    base = scoring_grid_for(gp, BOX)
+    nodes = tuple(torch.linspace(lo, hi, 13, dtype=F64) for lo, hi in zip(BOX.lower, BOX.upper, strict=True))
+    shape = scoring_grid_for(gp, BOX, align=nodes)
+    grid = BOX.grid(shape)
+    for d, (n, b) in enumerate(zip(shape, base, strict=True)):
+        assert (n - 1) % 12 == 0 and b <= n < b + 12
+        coords = torch.unique(grid[:, d])
+        assert coords.numel() == n
+        assert float((coords[:, None] - nodes[d][None, :]).abs().min(0).values.max()) <= 1e-12 * (BOX.upper[d] - BOX.lower[d])
+    assert shape != base  # the case is not trivial: 13 nodes are not on the unaligned grid
+    uneven = nodes[0].clone()
+    uneven[5] += 0.01
+    partial = torch.linspace(BOX.lower[1], 0.5 * (BOX.lower[1] + BOX.upper[1]), 7, dtype=F64)
+    assert scoring_grid_for(gp, BOX, align=(uneven, partial)) == base
+    assert scoring_grid_for(gp, BOX, align=(None, nodes[1])) == (base[0], shape[1])
+    with pytest.raises(ShapeError, match="one entry per action dim"):
+        scoring_grid_for(gp, BOX, align=(nodes[0],))
+
+
+def test_active_search_uses_the_objectives_crease_nodes(gp, monkeypatch):
+    """ActiveStrategy.search passes an objective's ``crease_nodes`` to the scoring grid."""
+    import bayesense.active.strategies as S
+
+    nodes = tuple(torch.linspace(lo, hi, 13, dtype=F64) for lo, hi in zip(BOX.lower, BOX.upper, strict=True))
+    obj = InformationObjective(gp, [0.3], [[0.2]])
+    seen = {}
+
+    def spy(objective, box, **kw):
+        seen.update(kw)
+        return optimize_action(objective, box, **kw)
+
+    monkeypatch.setattr(S, "optimize_action", spy)
+    strat = ActiveStrategy(BOX, FIRST_ACTION, 20, gp=gp, time_cap_s=math.inf)
+    strat.search(obj, None)
+    assert tuple(seen["grid_points"]) == scoring_grid_for(gp, BOX)
+    obj.crease_nodes = nodes
+    strat.search(obj, None)
+    assert tuple(seen["grid_points"]) == scoring_grid_for(gp, BOX, align=nodes) != scoring_grid_for(gp, BOX)
 
 
 # ------------------------------------------------------------------------------------------------

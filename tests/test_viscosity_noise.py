@@ -622,3 +622,28 @@ def test_objective_value_and_grad_where_the_discrepancy_field_is_zero():
     torch.testing.assert_close(v, v_ref.detach(), rtol=1e-12, atol=1e-15)
     assert torch.isfinite(g).all()
     assert float(((g - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-8
+
+
+def test_objective_crease_nodes_are_the_variance_fields_nodes(biased_gp):
+    """The action search aligns its scoring grid with these (bayesense.active.scoring_grid_for):
+    the discrepancy's field nodes when the model has one, None for the grasp offset alone."""
+    obj = RunBelief(biased_gp, (1.5, 0.6)).objective()
+    field = next((c.scale for c in obj.comps if c.scale is not None), None)
+    if field is None:
+        assert obj.crease_nodes is None
+    else:
+        f_nodes, a_nodes = obj.crease_nodes
+        assert torch.equal(f_nodes, field.f_nodes) and torch.equal(a_nodes, field.a_nodes)
+        assert f_nodes.numel() == 5 and a_nodes.numel() == 3
+
+
+def test_crease_nodes_of_fields_on_different_grids():
+    """Two fields whose nodes differ in a dim give None there (no single grid holds both)."""
+    from types import SimpleNamespace
+
+    fn, an = torch.linspace(0.3, 1.1, 5, dtype=F64), torch.linspace(-25, 25, 3, dtype=F64)
+    one = ScaleField(fn, an, torch.ones(5, 3, dtype=F64))
+    other = ScaleField(fn, torch.linspace(-25, 25, 5, dtype=F64), torch.ones(5, 5, dtype=F64))
+    fake = SimpleNamespace(comps=[SimpleNamespace(scale=one), SimpleNamespace(scale=other), SimpleNamespace(scale=None)])
+    f_nodes, a_nodes = BiasedInformationObjective.crease_nodes.fget(fake)
+    assert torch.equal(f_nodes, fn) and a_nodes is None

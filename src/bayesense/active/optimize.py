@@ -8,8 +8,8 @@ objective caches belief terms, see :class:`bayesense.active.mi.InformationObject
 Procedure: (1) score a fixed coarse grid plus a few random points in one batch (no gradients);
 (2) take the grid's local maxima, best first, as starting points (then the best of the rest, up to
 ``n_starts``); (3) run Adam on all of them at once in the unit
-cube, projecting back onto the box after every step; stop at convergence, ``max_iters`` or the
-time cap, whichever comes first.
+cube, projecting back onto the box after every step, halving the step size once on the first
+stall; stop at convergence, ``max_iters`` or the time cap, whichever comes first.
 """
 
 from __future__ import annotations
@@ -26,7 +26,7 @@ from .box import ActionBox
 
 
 def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 11, max_points: int = 41,
-                     per_lengthscale: float = 2.5) -> tuple[int, ...]:
+                     per_lengthscale: float = 2.5, align=None) -> tuple[int, ...]:
     """Scoring-grid size per action dim: ``per_lengthscale`` points per GP lengthscale across the box.
 
     An SE-kernel GP cannot vary much within a lengthscale, so a grid with one point per lengthscale
@@ -46,14 +46,46 @@ def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 11,
     fitted θ jitter, whose late-run objectives have several peaks within 5 % of each other,
     ~0.01 Hz wide and ~10° long: on 16 states of four runs, 33 × 6 found 95.4 % at worst, 41 × 11
     99.84 % (and 99.66 % against 99.37 % on 21 further states) for ~6 ms more per selection.
+
+    ``align``: per action dim, None or the node coordinates of a piecewise-linear field inside the
+    objective (:attr:`crease_nodes` of
+    :class:`~bayesense.experiments.viscosity_noise.BiasedInformationObjective`). Such a field has
+    creases at its nodes, and the objective's local maxima sit on them more often than anywhere
+    else (in late viscosity-run states, the maximum along the angle was a crease in 3 of the 3
+    worst searches). When the ``n_d`` nodes are evenly spaced from the box's lower to its upper
+    edge, the dim gets the smallest size from the rule above, or more, whose points include every
+    node (``n - 1`` a multiple of ``n_d - 1``; this may exceed ``max_points``): 41 × 11 becomes
+    49 × 13 on the viscosity box with its 13 × 13 noise-field nodes. Other node sets are ignored. Over 768 states of 96 benchmark runs this alone cut the searches below 99 % of the
+    201×201 grid maximum from 15 to 3 (with the halving step of :func:`optimize_action`, to 0).
     """
     ls = gp.params.lengthscale
     dims = list(range(gp.input_dim - box.dim, gp.input_dim)) if action_dims is None else list(action_dims)
+    align = (None,) * len(dims) if align is None else tuple(align)
+    if len(align) != len(dims):
+        from ..errors import ShapeError
+
+        raise ShapeError(f"align needs one entry per action dim ({len(dims)}), got {len(align)}")
     out = []
-    for d, lo, hi in zip(dims, box.lower, box.upper, strict=True):
-        n = math.ceil(per_lengthscale * (hi - lo) / float(ls[d])) + 1
-        out.append(int(min(max(n, min_points), max_points)))
+    for d, lo, hi, nodes in zip(dims, box.lower, box.upper, align, strict=True):
+        n = int(min(max(math.ceil(per_lengthscale * (hi - lo) / float(ls[d])) + 1, min_points), max_points))
+        step = _even_steps(nodes, lo, hi)
+        if step:
+            n = 1 + step * max(1, math.ceil((n - 1) / step))
+        out.append(n)
     return tuple(out)
+
+
+def _even_steps(nodes, lo: float, hi: float) -> int:
+    """``len(nodes) - 1`` if ``nodes`` are evenly spaced from ``lo`` to ``hi`` (to 1e-9 of the span), else 0."""
+    if nodes is None:
+        return 0
+    v = np.asarray(torch.as_tensor(nodes, dtype=torch.float64).detach(), dtype=float).reshape(-1)
+    if v.size < 2 or not np.all(np.isfinite(v)):
+        return 0
+    tol = 1e-9 * (hi - lo)
+    if np.abs(v - np.linspace(lo, hi, v.size)).max() > tol:
+        return 0
+    return int(v.size - 1)
 
 
 def _start_indices(vals: torch.Tensor, grid_shape: tuple[int, ...], n_grid: int, k: int,
@@ -122,13 +154,15 @@ def optimize_action(
     time_cap_s: float = 0.5,
     grid_points: int | tuple[int, ...] = 8,
     n_random: int = 16,
-    n_starts: int = 6,
+    n_starts: int = 8,
     max_iters: int = 60,
     lr: float = 0.01,
     tol: float = 1e-6,
     generator: torch.Generator | None = None,
     candidates: torch.Tensor | None = None,
     patience: int = 5,
+    halvings: int = 1,
+    patience_after_halving: int = 3,
 ) -> OptimizeResult:
     """Maximize ``objective`` over ``box``.
 
@@ -151,8 +185,20 @@ def optimize_action(
             every coordinate by about ``lr``; with 0.03 the start on the ridge of the broad belief's
             first-step objective overshot it and the search ended at 97.8 % of the 201×201 grid
             maximum.
-        tol, patience: stop when no start improved the best value by more than ``tol`` (relative)
-            for ``patience`` steps.
+        tol, patience: the search stalls when no start improved the best value by more than
+            ``tol`` (relative) for ``patience`` steps.
+        halvings, patience_after_halving: on a stall, halve the step size and go on (stalling
+            then after ``patience_after_halving`` steps), at most ``halvings`` times; the next
+            stall stops the search. Late in a viscosity run the maximum is often a crest
+            ~0.01 Hz wide, about one Adam step: the starts oscillated across it and stalled
+            below its top. Over 768 states of 96 benchmark runs (with the aligned scoring grid
+            of :func:`scoring_grid_for` and 8 starts) one halving took the worst search from
+            98.70 % to 99.39 % of the 201×201 grid maximum and the median from 100.04 % to
+            100.07 %, for ~6 ms more (median search 30 ms, against 22 ms with the previous 6
+            starts, no halving and the unaligned grid, whose worst was 95.2 %; one thread).
+        n_starts: 8; with 6, the visited actions (ranked with the grid's local maxima, and many of
+            them near-optimal late in a run) took every start in one state of 384, and a higher
+            peak on an unvisited crease was never climbed (96.7 %; with 8, 98.70 % at worst).
         generator: randomness for the random scoring points (None: no random points).
         candidates: ``(M, Dx)`` further actions (model units, inside the box) scored with the
             grid and ranked with its local maxima as starts. The active strategy passes the actions
@@ -215,8 +261,12 @@ def optimize_action(
             if float(v[j]) > best_val:
                 best_val, best_u = float(v[j]), u[j].detach().clone()
         if stall >= patience:
-            stopped_by = "converged"
-            break
+            if halvings <= 0:
+                stopped_by = "converged"
+                break
+            halvings -= 1
+            lr *= 0.5
+            patience, stall = patience_after_halving, 0
         if value_and_grad is None:
             (g,) = torch.autograd.grad(v.sum(), u)  # ascent direction; starts are independent
         else:

@@ -127,9 +127,10 @@ class ActiveStrategy(Strategy):
     name: str = field(default="active", init=False)
 
     def search(self, objective, generator: torch.Generator | None) -> OptimizeResult:
-        """Maximize ``objective`` as this strategy does: the model's scoring grid, the objective's
-        suggested starts (if it has any), the strategy's time cap and optimizer options."""
-        opts = {"grid_points": scoring_grid_for(self.gp, self.box),
+        """Maximize ``objective`` as this strategy does: the model's scoring grid (aligned with the
+        objective's ``crease_nodes`` if it has any), the objective's suggested starts (if any), the
+        strategy's time cap and optimizer options."""
+        opts = {"grid_points": scoring_grid_for(self.gp, self.box, align=getattr(objective, "crease_nodes", None)),
                 "candidates": getattr(objective, "suggested_starts", None), **self.optimizer_options}
         return optimize_action(objective, self.box, time_cap_s=self.time_cap_s, generator=generator, **opts)
 

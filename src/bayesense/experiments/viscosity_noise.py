@@ -1186,6 +1186,23 @@ class BiasedInformationObjective:
             self.C_bb = Cbb.reshape(C * K, E * C * K * E)
 
     @property
+    def crease_nodes(self) -> tuple | None:
+        """Per action dim, the nodes of the bilinear variance fields (their creases), for the
+        action search's scoring grid (:func:`bayesense.active.scoring_grid_for`'s ``align``);
+        None when no component has a field. All fields of a model share one node grid; if two
+        differ in a dim, that dim gets None."""
+        fields = [comp.scale for comp in self.comps if comp.scale is not None]
+        if not fields:
+            return None
+        out = []
+        for name in ("f_nodes", "a_nodes"):
+            first = getattr(fields[0], name)
+            same = all(getattr(fl, name).shape == first.shape and torch.equal(getattr(fl, name), first)
+                       for fl in fields[1:])
+            out.append(first if same else None)
+        return tuple(out)
+
+    @property
     def suggested_starts(self) -> torch.Tensor:
         """The visited actions, as extra starting candidates for the action search (see
         :func:`bayesense.active.optimize_action`'s ``candidates``)."""
