@@ -55,8 +55,9 @@ def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 11,
     worst searches). When the ``n_d`` nodes are evenly spaced from the box's lower to its upper
     edge, the dim gets the smallest size from the rule above, or more, whose points include every
     node (``n - 1`` a multiple of ``n_d - 1``; this may exceed ``max_points``): 41 × 11 becomes
-    49 × 13 on the viscosity box with its 13 × 13 noise-field nodes. Other node sets are ignored. Over 768 states of 96 benchmark runs this alone cut the searches below 99 % of the
-    201×201 grid maximum from 15 to 3 (with the halving step of :func:`optimize_action`, to 0).
+    49 × 13 on the viscosity box with its 13 × 13 noise-field nodes. Other node sets are ignored.
+    Over 768 states of 96 benchmark runs this alone cut the searches below 99 % of the 201×201 grid
+    maximum from 15 to 3 (with 8 starts and the step halving of :func:`optimize_action`, to 0).
     """
     ls = gp.params.lengthscale
     dims = list(range(gp.input_dim - box.dim, gp.input_dim)) if action_dims is None else list(action_dims)
