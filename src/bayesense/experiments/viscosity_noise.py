@@ -251,13 +251,18 @@ class ScaleField:
 
     def at(self, x: torch.Tensor) -> torch.Tensor:
         """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""
-        (v00, v10, v01, v11), u, w, _, _ = self._cell(x)
+        return self._bilinear(*self._cell(x)[:3])
+
+    @staticmethod
+    def _bilinear(corners, u, w):
+        v00, v10, v01, v11 = corners
         return (1 - u) * (1 - w) * v00 + u * (1 - w) * v10 + (1 - u) * w * v01 + u * w * v11
 
     def at_with_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """:meth:`at` and its gradient in ``x``: ``(...)`` and ``(..., 2)``."""
-        (v00, v10, v01, v11), u, w, du, dw = self._cell(x)
-        val = (1 - u) * (1 - w) * v00 + u * (1 - w) * v10 + (1 - u) * w * v01 + u * w * v11
+        corners, u, w, du, dw = self._cell(x)
+        v00, v10, v01, v11 = corners
+        val = self._bilinear(corners, u, w)
         gf = ((1 - w) * (v10 - v00) + w * (v11 - v01)) * du
         ga = ((1 - u) * (v01 - v00) + u * (v11 - v10)) * dw
         return val, torch.stack([gf, ga], -1)
@@ -1219,7 +1224,7 @@ class BiasedInformationObjective:
         :meth:`~bayesense.models.moments.PartialMoments.jet`), then
         :math:`\partial r = (2 w^\top \partial C - w^\top \partial S\, w) / \Sigma_{\theta\theta}`,
         :math:`w = S^{-1} C`, and :math:`\partial I = \tfrac12 \partial r / (1 - r)`. No autograd graph:
-        at the optimizer's six starts its bookkeeping took more time than the arithmetic. Checked
+        at the optimizer's few starts its bookkeeping took more time than the arithmetic. Checked
         against autograd through :meth:`__call__` in ``tests/test_viscosity_noise.py``.
         """
         return self._evaluate(x, grad=True)

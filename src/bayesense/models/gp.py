@@ -293,7 +293,11 @@ class FastPredictor:
 
     def var_y(self, k: Tensor) -> Tensor:
         """Predictive variance of y ``(...,)`` from the kernel vector ``(..., U)``."""
-        return (self.sf2 - torch.linalg.vecdot(k @ self.B, k)).clamp_min(0.0) + self.sn2
+        return self._var_from_quad(torch.linalg.vecdot(k @ self.B, k))
+
+    def _var_from_quad(self, quad: Tensor) -> Tensor:
+        """y-variance from the quadratic form ``k^T B k``."""
+        return (self.sf2 - quad).clamp_min(0.0) + self.sn2
 
     def mean_var(self, z: Tensor) -> tuple[Tensor, Tensor]:
         """Mean ``(..., E)`` and y-variance ``(...,)``."""
@@ -322,7 +326,7 @@ class FastPredictor:
             N = z.shape[0]
             return (self.m0 + Wb).expand(N, -1), self.var_y(W).expand(N)
         quad = torch.linalg.vecdot(psi @ M, psi)
-        return self.m0 + psi @ Wb, (self.sf2 - quad).clamp_min(0.0) + self.sn2
+        return self.m0 + psi @ Wb, self._var_from_quad(quad)
 
     def mean_jac_var(self, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """Mean ``(..., E)``, Jacobian ``(..., E, D)`` and y-variance ``(...,)``."""
