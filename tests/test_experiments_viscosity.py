@@ -349,6 +349,20 @@ def test_benchmark_small(gp, tmp_path):
         _, _, MIm = V.landscape(gp, m, v, cfg.landscape_grid, noise_model=True)
         assert Lm["max_mi"] == pytest.approx(float(MIm.max()), rel=1e-12)
         assert Lm["median_mi"] == pytest.approx(float(np.median(MIm)), rel=1e-12)
+    # the landscape sweep: every belief of the configured grid, both objectives, recomputed at two
+    sw = on_disk["landscape_sweep"]
+    assert sw["grid"] == min(cfg.sweep_grid, cfg.landscape_grid) == 21
+    for key, nm in (("gp", False), ("model", True)):
+        rows = sw[key]
+        assert [(r["mean"], r["variance"]) for r in rows] == [(m, v) for v in cfg.sweep_variances
+                                                               for m in cfg.sweep_means]
+        for m, v in ((1.5, 0.7), (3.0, 0.04)):
+            r = next(r for r in rows if r["mean"] == m and r["variance"] == v)
+            F, A, MI = V.landscape(gp, m, v, sw["grid"], noise_model=nm)
+            i = np.unravel_index(np.argmax(MI), MI.shape)
+            assert r["argmax"] == pytest.approx([float(F[i]), float(A[i])], rel=1e-12)
+            assert r["max_mi"] == pytest.approx(float(MI.max()), rel=1e-12)
+            assert r["median_mi"] == pytest.approx(float(np.median(MI)), rel=1e-12)
     # the active optimizer against the 201x201 grid of the loop's own objective (the benchmark's
     # check, spec target 99 %), on the prior states and on replayed states of the active runs
     rows = on_disk["speed"]["optimizer_vs_grid"]
@@ -356,12 +370,29 @@ def test_benchmark_small(gp, tmp_path):
     assert [r["steps_replayed"] for r in rows[:2]] == [0, 0] and all(r["steps_replayed"] > 0 for r in rows[2:])
     assert len(rows) == 2 + cfg.optimality_beliefs
     figs = on_disk["figures"]
-    assert {"fig2_gp_slices", "fig4_variance", "fig4b_mse", "fig5_landscapes", "fig3_run"} <= set(figs)
+    assert {"fig2_gp_slices", "fig4_variance", "fig4b_mse", "fig5_landscapes", "fig3_run",
+            "fig5c_argmax_sweep"} <= set(figs)
     for f in figs.values():
         data = (tmp_path / f).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000
     assert not list(tmp_path.glob(".tmp-*"))
     V.format_benchmark(res)  # renders
+
+
+def test_sweep_segments_cut_where_the_argmax_frequency_jumps():
+    rows = [{"mean": m, "variance": v, "argmax": [f, a]}
+            for v, pts in ((0.2, [(0.0, 0.93, 2.0), (0.5, 0.95, 5.0), (1.0, 0.97, 3.0), (1.5, 1.10, 22.0),
+                                  (2.0, 1.09, 23.0), (2.5, 0.40, -25.0)]),
+                           (0.7, [(0.0, 0.50, 0.0)]))
+            for m, f, a in pts]
+    # unsorted input; the tolerance is taken from each segment's first row (0.97 is within 0.05 of 0.93)
+    segs = V.sweep_segments(rows[::-1], 0.2)
+    assert segs == [{"means": (0.0, 1.0), "f": (0.93, 0.97), "phi": (2.0, 5.0)},
+                    {"means": (1.5, 2.0), "f": (1.09, 1.10), "phi": (22.0, 23.0)},
+                    {"means": (2.5, 2.5), "f": (0.40, 0.40), "phi": (-25.0, -25.0)}]
+    assert V.sweep_segments(rows, 0.7) == [{"means": (0.0, 0.0), "f": (0.5, 0.5), "phi": (0.0, 0.0)}]
+    assert V.sweep_segments(rows, 0.04) == []
+    assert len(V.sweep_segments(rows, 0.2, tol_hz=0.015)) == 5  # 0.93 | 0.95 | 0.97 | 1.10, 1.09 | 0.40
 
 
 def test_quick_config_is_smaller_than_the_default():
@@ -391,7 +422,11 @@ def test_figures_label_every_axis(gp, tmp_path, monkeypatch):
     names = [plots.viscosity_gp_slices(gp, tmp_path / "f2.png", n=9), plots.viscosity_run(run, tmp_path / "f3.png"),
              plots.viscosity_variance(strategies, tmp_path / "f4.png"), plots.viscosity_mse(strategies, tmp_path / "m.png"),
              plots.viscosity_landscapes(land, tmp_path / "f5.png")]
-    assert names == ["f2.png", "f3.png", "f4.png", "m.png", "f5.png"]
+    sweep = {"grid": 9, "variances": [0.2], "gp": V.landscape_sweep(gp, (0.0, 2.0), (0.2,), 9),
+             "model": V.landscape_sweep(gp, (0.0, 2.0), (0.2,), 9, noise_model=True)}
+    landd = {"broad": {"belief": {"mean": 1.5, "variance": 0.7}, "argmax": [0.9, 5.0]}}
+    names.append(plots.viscosity_argmax_sweep(sweep, tmp_path / "f5c.png", landd))
+    assert names == ["f2.png", "f3.png", "f4.png", "m.png", "f5.png", "f5c.png"]
     for n in names:
         assert (tmp_path / n).read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     assert not list(tmp_path.glob(".tmp-*"))
@@ -404,7 +439,7 @@ def test_figures_label_every_axis(gp, tmp_path, monkeypatch):
         # the first axes of each figure names its quantity on y
         assert axes[0][1], axes
     # units in brackets on the data axes (f [Hz], phi [deg]) of the slice and landscape figures
-    for axes in (seen[0], seen[4]):
+    for axes in (seen[0], seen[4], seen[5]):
         for xlabel, ylabel, _, label in axes:
             if label != "<colorbar>":
                 assert "[" in xlabel and "[" in ylabel, (xlabel, ylabel)

@@ -209,6 +209,12 @@ def test_viscosity_benchmark_report(tmp_path):
     html = R.viscosity_benchmark_report(tmp_path / "rep", res, tmp_path / "bench").read_text()
     assert embedded_images(html) == [fig.read_bytes()]  # fig5 is missing on disk: skipped
     assert "steps_to_match = 7" in html and "Fig. 4" in html
+    assert "Landscape argmax" not in html  # no sweep in the result: no section
+    res["landscape_sweep"] = {"grid": 5, "variances": [0.2], "gp": [
+        {"mean": m, "variance": 0.2, "argmax": [f, a]} for m, f, a in ((0.0, 0.93, 2.0), (1.0, 0.95, 4.0), (3.0, 1.1, 22.0))]}
+    html = R.viscosity_benchmark_report(tmp_path / "rep2", res, tmp_path / "bench").read_text()
+    assert "Landscape argmax over beliefs" in html
+    assert "0.930 … 0.950" in html and "1.100 … 1.100" in html and "+22.0 … +22.0" in html
 
 
 # ------------------------------------------------------------------------------------------------

@@ -143,8 +143,42 @@ def viscosity_landscapes(arrays: dict, path: Path) -> str:
     return _save(fig, path)
 
 
-def viscosity_figures(gp, runs: dict, figure_run, land_arrays: dict, out: Path) -> dict:
-    """Write Figs. 2–5 (+ MSE per step) into ``out``; returns name → file."""
+def viscosity_argmax_sweep(sweep: dict, path: Path, land: dict | None = None) -> str:
+    """Where the landscape peaks, belief by belief: argmax frequency and angle against the belief
+    mean, one line per belief variance, GP-only (solid, as Fig. 5) and the estimator's first-step
+    objective (dashed); the two Fig. 5 beliefs' argmax (``land``) starred."""
+    plt = _plt()
+    fig, axes = plt.subplots(1, 2, figsize=(10.4, 4.0), constrained_layout=True)
+    colors = plt.rcParams["axes.prop_cycle"].by_key()["color"]
+    for key, ls in (("gp", "-"), ("model", "--")):
+        rows = sweep.get(key) or []
+        for c, v in zip(colors, sweep["variances"], strict=False):
+            rs = sorted((r for r in rows if r["variance"] == v), key=lambda r: r["mean"])
+            if not rs:
+                continue
+            m = [r["mean"] for r in rs]
+            lab = f"{'GP (Fig. 5)' if key == 'gp' else 'estimator'}, variance {v:g}"
+            for ax, j in zip(axes, (0, 1), strict=True):
+                ax.plot(m, [r["argmax"][j] for r in rs], ls, color=c, marker=".", label=lab)
+    for name, d in (land or {}).items():
+        b = d["belief"]
+        for ax, j in zip(axes, (0, 1), strict=True):
+            ax.plot(b["mean"], d["argmax"][j], "k*", ms=11)
+            ax.annotate(f"Fig. 5 {name}", (b["mean"], d["argmax"][j]), textcoords="offset points",
+                        xytext=(4, 6), fontsize=8)
+    axes[0].set_ylabel("argmax shaking frequency f [Hz]")
+    axes[1].set_ylabel("argmax rotation angle φ [deg]")
+    for ax in axes:
+        ax.set_xlabel("belief mean [log10 cSt]")
+        ax.grid(alpha=0.3)
+    axes[1].legend(fontsize=7, loc="best")
+    fig.suptitle(f"most informative action vs belief ({sweep['grid']}×{sweep['grid']} grid)")
+    return _save(fig, path)
+
+
+def viscosity_figures(gp, runs: dict, figure_run, land_arrays: dict, out: Path, *, sweep: dict | None = None,
+                      land: dict | None = None) -> dict:
+    """Write Figs. 2–5 (+ MSE per step, + the landscape sweep when given) into ``out``; returns name → file."""
     from .experiments.viscosity import RunResult  # noqa: F401  (type only)
 
     strategies = {}
@@ -161,4 +195,6 @@ def viscosity_figures(gp, runs: dict, figure_run, land_arrays: dict, out: Path) 
     }
     if figure_run is not None:
         figs["fig3_run"] = viscosity_run(figure_run, out / "fig3_run.png")
+    if sweep is not None:
+        figs["fig5c_argmax_sweep"] = viscosity_argmax_sweep(sweep, out / "fig5c_argmax_sweep.png", land)
     return figs

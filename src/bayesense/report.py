@@ -170,6 +170,8 @@ def _belief_trace(run, path: Path) -> None:
 
 
 def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
+    from .experiments.viscosity import sweep_segments
+
     fig_dir = Path(fig_dir)
     paper = result["paper"]["mse_final"]
     rows = [[s, r["trials"], r["mse_final"], paper.get(s, ""), r["variance_per_step"][-1], r["coverage_95"],
@@ -187,7 +189,8 @@ def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
                 "fig3_run": "Fig. 3: an active run step by step",
                 "fig4_variance": "Fig. 4: posterior variance vs step per strategy",
                 "fig4b_mse": "MSE of the posterior mean vs step per strategy",
-                "fig5_landscapes": "Fig. 5: information landscapes, broad (μ=1.5, Σ=0.7) and narrow (μ=0.3, Σ=0.2)"}
+                "fig5_landscapes": "Fig. 5: information landscapes, broad (μ=1.5, Σ=0.7) and narrow (μ=0.3, Σ=0.2)",
+                "fig5c_argmax_sweep": "the landscape's argmax over beliefs N(mean, variance), GP and estimator"}
     sections = [
         Section("Strategy comparison (paper 000, §IV-B)",
                 f"steps_to_match = {result['steps_to_match']} (paper: 7-10).",
@@ -199,6 +202,12 @@ def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
                         for k, v in result["landscape"].items()]
                        + [[f"{k} (estimator's first step, noise model)", v["max_mi"], v["median_mi"], v["max_over_median"],
                            v["argmax"]] for k, v in result.get("landscape_model", {}).items()])),
+        *([Section("Landscape argmax over beliefs (GP, as Fig. 5)",
+                   table=(["variance", "belief means", "argmax f Hz", "argmax φ deg"],
+                          [[v, f"{g['means'][0]:g} … {g['means'][1]:g}", f"{g['f'][0]:.3f} … {g['f'][1]:.3f}",
+                            f"{g['phi'][0]:+.1f} … {g['phi'][1]:+.1f}"]
+                           for v in sw["variances"] for g in sweep_segments(sw["gp"], v)]))]
+          if (sw := result.get("landscape_sweep")) else []),
         Section("Figures", images=[(captions.get(k, k), fig_dir / v) for k, v in figs.items()]),
     ]
     return write_report(out_dir, "bayesense — viscosity benchmark", sections, result["config"])

@@ -585,12 +585,20 @@ def estimate_from_file(gp: GP, path, *, prior=PRIOR, on_step=None, columns=None)
 LIQUIDS_CST = {"water": 1.0, "motor_oil": 120.0, "glycerine": 1200.0, "mix_30cst": 30.0}
 
 
+# beliefs N(mean, variance) of the landscape sweep (benchmark JSON ``landscape_sweep``), over θ = log10 cSt
+SWEEP_MEANS = tuple(float(m) for m in np.round(np.arange(-0.5, 3.76, 0.25), 2))
+SWEEP_VARIANCES = (0.04, 0.2, 0.7)
+
+
 @dataclass
 class BenchmarkConfig:
     steps: int = 20
     trials: dict = field(default_factory=lambda: {"active": 6, "random": 6, "frequency": 3, "grid": 3})
     liquids: dict = field(default_factory=lambda: dict(LIQUIDS_CST))
     landscape_grid: int = 201
+    sweep_grid: int = 101  # the landscape sweep's grid (capped by landscape_grid)
+    sweep_means: tuple = SWEEP_MEANS
+    sweep_variances: tuple = SWEEP_VARIANCES
     optimality_beliefs: int = 12  # beliefs from the active runs checked against the 201×201 grid
     time_cap_s: float = 0.5
     botorch: bool = True
@@ -602,7 +610,7 @@ class BenchmarkConfig:
                    landscape_grid=61, optimality_beliefs=3, is_quick=True)
 
     def total_work(self) -> int:
-        return len(self.liquids) * sum(self.trials.values()) + 2 + self.optimality_beliefs
+        return len(self.liquids) * sum(self.trials.values()) + 3 + self.optimality_beliefs
 
 
 def _values_on(obj, points: torch.Tensor, chunk: int = 2048) -> torch.Tensor:
@@ -625,6 +633,48 @@ def landscape(gp: GP, mean: float, var: float, n: int = 201, chunk: int = 2048, 
     F = grid[:, 0].reshape(n, n).numpy()
     A = grid[:, 1].reshape(n, n).numpy()
     return F, A, vals.reshape(n, n).numpy()
+
+
+def _landscape_summary(F: np.ndarray, A: np.ndarray, MI: np.ndarray) -> dict:
+    """Maximum, median and argmax ``[f, φ]`` of one landscape (the JSON's ``landscape`` entries)."""
+    i = np.unravel_index(np.argmax(MI), MI.shape)
+    return {"max_mi": float(MI.max()), "median_mi": float(np.median(MI)), "argmax": [float(F[i]), float(A[i])],
+            "max_over_median": float(MI.max() / max(np.median(MI), 1e-300))}
+
+
+def landscape_sweep(gp: GP, means=SWEEP_MEANS, variances=SWEEP_VARIANCES, n: int = 101,
+                    noise_model: bool = False) -> list[dict]:
+    """Where the information landscape peaks, belief by belief: one row per (mean, variance).
+
+    Fig. 5 shows two beliefs; this maps the landscape's argmax, maximum and median over beliefs
+    N(mean, variance) on an ``n × n`` grid (:func:`landscape`, GP-only or, with ``noise_model``,
+    the estimator's first-step objective), which shows for which beliefs the most informative
+    action changes and where to.
+    """
+    rows = []
+    for v in variances:
+        for m in means:
+            rows.append({"mean": float(m), "variance": float(v),
+                         **_landscape_summary(*landscape(gp, float(m), float(v), n, noise_model=noise_model))})
+    return rows
+
+
+def sweep_segments(rows: list[dict], variance: float, tol_hz: float = 0.05) -> list[dict]:
+    """The sweep's rows at ``variance`` cut into runs of consecutive means whose argmax frequency
+    stays within ``tol_hz`` of the run's first: ``[{"means": (lo, hi), "f": (lo, hi), "phi": (lo, hi)}]``."""
+    rs = sorted((r for r in rows if r["variance"] == variance), key=lambda r: r["mean"])
+    segs: list[list[dict]] = []
+    for r in rs:
+        if segs and abs(r["argmax"][0] - segs[-1][0]["argmax"][0]) <= tol_hz:
+            segs[-1].append(r)
+        else:
+            segs.append([r])
+
+    def span(vals):
+        return (min(vals), max(vals))
+
+    return [{"means": span([r["mean"] for r in g]), "f": span([r["argmax"][0] for r in g]),
+             "phi": span([r["argmax"][1] for r in g])} for g in segs]
 
 
 def _botorch_peer(obj, box: ActionBox, time_cap_s: float, seed: int):
@@ -743,13 +793,16 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
     for name, (m, v) in {"broad": (1.5, 0.7), "narrow": (0.3, 0.2)}.items():
         for out, noise_model in ((land, False), (land_model, True)):
             F, A, MI = landscape(gp, m, v, cfg.landscape_grid, noise_model=noise_model)
-            i = np.unravel_index(np.argmax(MI), MI.shape)
-            out[name] = {"belief": {"mean": m, "variance": v}, "max_mi": float(MI.max()),
-                         "median_mi": float(np.median(MI)), "argmax": [float(F[i]), float(A[i])],
-                         "max_over_median": float(MI.max() / max(np.median(MI), 1e-300))}
+            out[name] = {"belief": {"mean": m, "variance": v}, **_landscape_summary(F, A, MI)}
             if not noise_model:
                 land_arrays[name] = (F, A, MI)
         adv(1)
+    # the argmax over a range of beliefs (the two of Fig. 5 are two points of it)
+    n_sweep = min(cfg.sweep_grid, cfg.landscape_grid)
+    sweep = {"grid": n_sweep, "means": list(cfg.sweep_means), "variances": list(cfg.sweep_variances),
+             **{key: landscape_sweep(gp, cfg.sweep_means, cfg.sweep_variances, n_sweep, noise_model=nm)
+                for key, nm in (("gp", False), ("model", True))}}
+    adv(1)
 
     # optimality and speed of the active search vs a 201×201 grid and BoTorch, on the objective the
     # loop optimizes: the first step's (prior offsets only) for the landscape beliefs, and the
@@ -808,6 +861,7 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
         "steps_to_match": steps_to_match,
         "landscape": land,
         "landscape_model": land_model,
+        "landscape_sweep": sweep,
         "speed": speed,
         "paper": {"mse_final": {"active": 0.48, "frequency": 0.52, "random": ">=0.72", "grid": ">=0.72"},
                   "steps_to_match": "7-10"},
@@ -822,7 +876,7 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
 
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)
-        result["figures"] = viscosity_figures(gp, runs, figure_run, land_arrays, out)
+        result["figures"] = viscosity_figures(gp, runs, figure_run, land_arrays, out, sweep=sweep, land=land)
         atomic_write_text(out / "viscosity.json", json.dumps(result, indent=2))
     return result
 
@@ -844,11 +898,26 @@ def format_benchmark(result: dict):
         return ", ".join(f"{k} max/median={v['max_over_median']:.1f} argmax=[{v['argmax'][0]:.3f}, {v['argmax'][1]:.2f}]"
                          for k, v in d.items())
 
+    def span(lo_hi, fmt):
+        a, b = (f"{0.0 if float(f'{x:{fmt}}') == 0 else x:{fmt}}" for x in lo_hi)  # no "-0.0"
+        return a if a == b else f"{a}..{b}"
+
+    def sweep(rows, variances):
+        out = []
+        for v in variances:
+            segs = "; ".join(f"mean {span(g['means'], 'g')}: {span(g['f'], '.3f')} Hz, {span(g['phi'], '+.1f')} deg"
+                             for g in sweep_segments(rows, v))
+            out.append(f"  variance {v:g}: {segs}")
+        return out
+
+    sw = result.get("landscape_sweep")
     lines = [t,
              f"steps_to_match: {result['steps_to_match']} (paper: 7-10)",
              "landscape (GP, as Fig. 5): " + land(result["landscape"]),
              *(["landscape (the estimator's first-step objective, noise model included): "
                 + land(result["landscape_model"])] if result.get("landscape_model") else []),
+             *([f"landscape argmax over beliefs N(mean, variance) (GP, {sw['grid']}x{sw['grid']} grid):",
+                *sweep(sw["gp"], sw["variances"])] if sw else []),
              f"active select median {sp['active_select_ms_median']:.1f} ms; belief update median "
              f"{sp['belief_update_ms_median']:.3f} ms in the loop"
              + (f", {sp['belief_update_ms_replay_median']:.3f} ms replayed alone"
