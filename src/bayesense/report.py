@@ -205,7 +205,7 @@ def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
         *([Section("Landscape argmax over beliefs (GP, as Fig. 5)",
                    table=(["variance", "belief means", "argmax f Hz", "argmax φ deg"],
                           [[v, f"{g['means'][0]:g} … {g['means'][1]:g}", f"{g['f'][0]:.3f} … {g['f'][1]:.3f}",
-                            f"{g['phi'][0]:+.1f} … {g['phi'][1]:+.1f}"]
+                            f"{round(g['phi'][0], 1) + 0.0:+.1f} … {round(g['phi'][1], 1) + 0.0:+.1f}"]  # no "-0.0"
                            for v in sw["variances"] for g in sweep_segments(sw["gp"], v)]))]
           if (sw := result.get("landscape_sweep")) else []),
         Section("Figures", images=[(captions.get(k, k), fig_dir / v) for k, v in figs.items()]),
