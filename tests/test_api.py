@@ -56,6 +56,27 @@ def test_update_equals_eqs_6_7(gp):
     assert est.step_count == 3
 
 
+def test_next_action_prepares_the_update_it_is_used_by():
+    """With the shipped model (noise model: the prepared path exists), the estimator's updates equal
+    a RunBelief's plain updates on the same (action, observation) pairs, whether the user reports
+    the proposed action (prepared: ``prepare_ms`` > 0) or another one (not: ``prepare_ms`` == 0)."""
+    from bayesense.experiments.viscosity_noise import RunBelief
+
+    gp = V.load_sensor_model()
+    est = ViscosityEstimator(model=gp, time_cap_s=0.2)
+    ref = RunBelief(gp, (1.5, 1.0))
+    for k in range(4):
+        a = est.next_action()
+        if k == 2:
+            a = (0.77, -3.0)  # the robot did something else
+        y = _y(k)
+        e = est.update(a, y)
+        x = torch.tensor(a, dtype=torch.float64)
+        ref.update(x, V.model_observation(gp, y, x.numpy()))
+        assert (e.mean, e.variance) == (float(ref.theta.mean[0]), float(ref.theta.cov[0, 0]))
+        assert (e.prepare_ms > 0) == (k != 2) and e.update_ms > 0
+
+
 def test_stream_equals_estimate_from_file(gp, tmp_path):
     from bayesense.tables import write_csv
 

@@ -366,6 +366,10 @@ def test_benchmark_small(gp, tmp_path):
     # the active optimizer against the 201x201 grid of the loop's own objective (the benchmark's
     # check, spec target 99 %), on the prior states and on replayed states of the active runs
     rows = on_disk["speed"]["optimizer_vs_grid"]
+    sp = on_disk["speed"]
+    idle = sp["after_idle"]
+    assert idle["idle_ms"] == 50.0 and idle["steps"] == 2 * cfg.steps
+    assert min(idle["update_ms_median"], idle["prepare_ms_median"], idle["correct_ms_median"]) > 0
     assert on_disk["speed"]["ours_ratio_min"] >= 0.99
     assert [r["steps_replayed"] for r in rows[:2]] == [0, 0] and all(r["steps_replayed"] > 0 for r in rows[2:])
     assert len(rows) == 2 + cfg.optimality_beliefs

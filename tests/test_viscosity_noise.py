@@ -37,6 +37,7 @@ from bayesense.experiments.viscosity_noise import (
     estimate_whitening,
     offset_nugget,
 )
+from bayesense.gaussian import Gaussian
 from bayesense.models import fit_gp
 
 F64 = torch.float64
@@ -316,6 +317,82 @@ def test_near_repeated_actions_keep_the_offset_algebra_accurate(biased_gp):
         Ct = C[:1]
         mi = -0.5 * torch.log1p(-(Ct @ torch.linalg.solve(S, Ct.T))[0, 0] / st.cov[0, 0])
         assert float(obj(x[None])[0]) == pytest.approx(float(mi), rel=1e-6, abs=1e-12)
+
+
+def _obs_sequence(n: int, seed: int):
+    """Actions (with exact repeats and buffer growth: 3 outputs x 30 blocks > the 64-wide buffer)
+    and observations for the prepare tests."""
+    gen = torch.Generator().manual_seed(seed)
+    xs = [torch.tensor([0.3 + 0.8 * float(torch.rand(1, generator=gen)),
+                        -25.0 + 50.0 * float(torch.rand(1, generator=gen))], dtype=F64) for _ in range(n)]
+    if n > 12:
+        xs[7] = xs[3].clone()
+        xs[12] = xs[11].clone()
+    ys = [torch.randn(3, generator=gen, dtype=F64) * 0.3 for _ in range(n)]
+    return xs, ys
+
+
+def _same_state(a: RunBelief, b: RunBelief):
+    assert torch.equal(a.state.mean, b.state.mean)
+    assert torch.equal(a.state.cov, b.state.cov)
+    assert torch.equal(a.actions, b.actions)
+    assert np.array_equal(a._linv, b._linv) and np.array_equal(a._sv, b._sv) and np.array_equal(a._nug, b._nug)
+
+
+def test_prepared_update_is_the_update(biased_gp):
+    """prepare(x) then update(x, y) gives the belief and log-likelihood update(x, y) alone gives,
+    bit for bit (same operations; the downdate on a copy), through new blocks, reused blocks and
+    the buffers' growth; prepare leaves the state as it was; work prepared for another action or
+    another state is discarded, not used."""
+    gp = biased_gp
+    xs, ys = _obs_sequence(30, 4)
+    ref, rb = RunBelief(gp, (1.5, 0.6)), RunBelief(gp, (1.5, 0.6))
+    for t, (x, y) in enumerate(zip(xs, ys, strict=True)):
+        ll_ref = ref.update(x, y)
+        mean0, cov0 = rb.state.mean.clone(), rb.state.cov.clone()
+        if t % 5 == 2:
+            rb.prepare(xs[(t + 1) % len(xs)])  # another action: update must not use it
+        else:
+            rb.prepare(x)
+            if t % 5 == 4:
+                rb.prepare(x)  # twice: the second replaces the first
+        assert torch.equal(rb.state.mean, mean0) and torch.equal(rb.state.cov, cov0)
+        prepared_cov = rb._prepared[9]  # where the prepared downdate lies
+        ll = rb.update(x, y)
+        assert ll == ll_ref
+        _same_state(rb, ref)
+        # the prepared path was taken exactly when the action matched (the state is that downdate)
+        assert (rb.state.cov.data_ptr() == prepared_cov.data_ptr()) == (t % 5 != 2)
+    assert rb.num_blocks == 28  # two repeats reused their blocks
+
+
+def test_prepared_update_after_the_state_is_replaced(biased_gp):
+    gp = biased_gp
+    xs, ys = _obs_sequence(4, 5)
+    ref, rb = RunBelief(gp, (1.5, 0.6)), RunBelief(gp, (1.5, 0.6))
+    for x, y in zip(xs[:2], ys[:2], strict=True):
+        ref.update(x, y)
+        rb.update(x, y)
+    rb.prepare(xs[2])
+    # a user edit of the state between prepare and update (the prepared gain belongs to the old one)
+    rb.state = Gaussian(rb.state.mean.clone(), rb.state.cov.clone() * 1.5)
+    ref.state = Gaussian(ref.state.mean.clone(), ref.state.cov.clone() * 1.5)
+    assert rb.update(xs[2], ys[2]) == ref.update(xs[2], ys[2])
+    assert torch.equal(rb.state.mean, ref.state.mean) and torch.equal(rb.state.cov, ref.state.cov)
+
+
+def test_prepared_update_rejects_a_bad_observation_and_keeps_the_work(biased_gp):
+    gp = biased_gp
+    xs, ys = _obs_sequence(3, 6)
+    ref, rb = RunBelief(gp, (1.5, 0.6)), RunBelief(gp, (1.5, 0.6))
+    ref.update(xs[0], ys[0])
+    rb.update(xs[0], ys[0])
+    rb.prepare(xs[1])
+    with pytest.raises(ShapeError, match="observation must have 3 values"):
+        rb.update(xs[1], torch.zeros(4, dtype=F64))
+    assert rb._prepared is not None  # nothing was consumed
+    assert rb.update(xs[1], ys[1]) == ref.update(xs[1], ys[1])
+    _same_state(rb, ref)
 
 
 def test_repeating_an_action_has_diminishing_information(biased_gp):

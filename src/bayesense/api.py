@@ -37,7 +37,9 @@ class Estimate:
         mean: posterior mean (log10 cSt for viscosity, degrees for the soft robot).
         variance: posterior variance (same units squared).
         step: 1-based step count. update_ms: time the update took. select_ms: time the last
-            action selection took (viscosity; 0 otherwise).
+            action selection took (viscosity; 0 otherwise). prepare_ms: time spent, after the
+            selection, on the update's part that depends on the action only (viscosity, when the
+            update used it; 0 otherwise): ``update_ms`` is then only what followed the observation.
     """
 
     mean: float
@@ -45,6 +47,7 @@ class Estimate:
     step: int
     update_ms: float
     select_ms: float = 0.0
+    prepare_ms: float = 0.0
 
     @property
     def sd(self) -> float:
@@ -85,12 +88,25 @@ class ViscosityEstimator:
         self.belief = self._run.theta
         self.step_count = 0
         self._last_select_ms = 0.0
+        self._last_prepare_ms = 0.0
+        self._prepared_for = None
 
     def next_action(self) -> tuple[float, float]:
-        """The next action ``(frequency_hz, angle_deg)`` for the current belief."""
+        """The next action ``(frequency_hz, angle_deg)`` for the current belief.
+
+        It also prepares the update for that action (:meth:`RunBelief.prepare
+        <bayesense.experiments.viscosity_noise.RunBelief.prepare>`), so that :meth:`update` with
+        this action only does the part that needs the observation: the rest runs here, before the
+        robot shakes and records. An update with another action does the whole update.
+        """
         sel = self._strategy.select(self.step_count + 1, self.belief, self._gen)
         self._last_select_ms = sel.select_ms
-        return float(sel.action[0]), float(sel.action[1])
+        x = self.box.validate(sel.action)
+        t0 = time.perf_counter()
+        self._run.prepare(x)
+        self._prepared_for = x.numpy().copy()
+        self._last_prepare_ms = (time.perf_counter() - t0) * 1e3
+        return float(x[0]), float(x[1])
 
     def update(self, action, observation) -> Estimate:
         """Condition the belief on the 11-D feature ``observation`` recorded under ``action``."""
@@ -101,13 +117,16 @@ class ViscosityEstimator:
         if y.shape[0] != self.gp.output_dim:
             raise ShapeError(f"observation must have {self.gp.output_dim} values, got {y.shape[0]}")
         y = V.model_observation(self.gp, y.numpy(), x.numpy())
+        prepared = self._prepared_for is not None and bool((x.numpy() == self._prepared_for).all())
+        prepare_ms = self._last_prepare_ms if prepared else 0.0
+        self._prepared_for, self._last_prepare_ms = None, 0.0
         t0 = time.perf_counter()
         self._run.update(x, y)
         self.belief = self._run.theta
         ms = (time.perf_counter() - t0) * 1e3
         self.step_count += 1
         return Estimate(float(self.belief.mean[0]), float(self.belief.cov[0, 0]), self.step_count, ms,
-                        self._last_select_ms)
+                        self._last_select_ms, prepare_ms)
 
 
 class SoftRobotEstimator:

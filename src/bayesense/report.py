@@ -181,6 +181,11 @@ def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
                   ["belief update, median ms", sp["belief_update_ms_median"], "≤ 1"],
                   ["optimizer / 201×201 grid max (min over beliefs)", sp["ours_ratio_min"], "≥ 0.99"],
                   ["optimizer ms (median)", sp["ours_ms_median"], ""]]
+    if sp.get("after_idle"):
+        idle = sp["after_idle"]
+        speed_rows.insert(2, [f"belief update after a {idle['idle_ms']:g} ms idle wait: in one go / prepared "
+                              "before the wait, median ms",
+                              f"{idle['update_ms_median']:.3f} / {idle['correct_ms_median']:.3f}", ""])
     if "botorch_ms_median" in sp:
         speed_rows += [["BoTorch optimize_acqf ms (median)", sp["botorch_ms_median"], "peer"],
                        ["BoTorch / grid max (median)", sp["botorch_ratio_median"], "peer"]]

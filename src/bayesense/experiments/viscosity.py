@@ -732,6 +732,38 @@ def _replay_update_ms(gp: GP, runs: list[RunResult], repeats: int = 3) -> float 
     return float(np.median(times))
 
 
+def _idle_update_ms(gp: GP, runs: list[RunResult], idle_s: float = 0.05, max_runs: int = 2) -> dict | None:
+    """Belief-update times after an idle wait, as on a robot that waits for its recording.
+
+    The first ``max_runs`` runs' (action, observation) sequences are replayed with the process
+    asleep for ``idle_s`` before each observation: once with the whole update after the wait, once
+    with :meth:`RunBelief.prepare` before it and only the correction after. After a wait the caches
+    and the CPU are cold, and every operation costs more than in a busy loop.
+    """
+    seqs = [[(torch.tensor([st.frequency_hz, st.angle_deg], dtype=torch.float64),
+              torch.as_tensor(st.observation, dtype=torch.float64)) for st in r.steps]
+            for r in runs[:max_runs] if all(st.observation is not None for st in r.steps)]
+    if not seqs:
+        return None
+    whole, prep, corr = [], [], []
+    for seq in seqs:
+        a, b = RunBelief(gp, runs[0].prior), RunBelief(gp, runs[0].prior)
+        for x, y in seq:
+            time.sleep(idle_s)
+            t0 = time.perf_counter()
+            a.update(x, y)
+            whole.append((time.perf_counter() - t0) * 1e3)
+            t0 = time.perf_counter()
+            b.prepare(x)
+            prep.append((time.perf_counter() - t0) * 1e3)
+            time.sleep(idle_s)
+            t0 = time.perf_counter()
+            b.update(x, y)
+            corr.append((time.perf_counter() - t0) * 1e3)
+    return {"idle_ms": idle_s * 1e3, "steps": len(whole), "update_ms_median": float(np.median(whole)),
+            "prepare_ms_median": float(np.median(prep)), "correct_ms_median": float(np.median(corr))}
+
+
 def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out_dir=None,
                   progress: Callable[[int], None] | None = None) -> dict:
     """Run the strategy comparison, the landscapes and the speed checks; write JSON and figures."""
@@ -845,6 +877,7 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
         "active_select_ms_median": strategies.get("active", {}).get("select_ms_median"),
         "belief_update_ms_median": float(np.median([st.update_ms for rs in runs.values() for r in rs for st in r.steps])),
         "belief_update_ms_replay_median": _replay_update_ms(gp, runs.get("active", [])),
+        "after_idle": _idle_update_ms(gp, runs.get("active", [])),
         "optimizer_vs_grid": opt_rows,
         "ours_ratio_min": float(min(r["ours_ratio"] for r in opt_rows)),
         "ours_ratio_median": float(np.median([r["ours_ratio"] for r in opt_rows])),
@@ -922,6 +955,10 @@ def format_benchmark(result: dict):
              f"{sp['belief_update_ms_median']:.3f} ms in the loop"
              + (f", {sp['belief_update_ms_replay_median']:.3f} ms replayed alone"
                 if sp.get("belief_update_ms_replay_median") is not None else "")
+             + (f"; after a {sp['after_idle']['idle_ms']:.0f} ms idle wait (a robot waiting for its recording) "
+                f"{sp['after_idle']['update_ms_median']:.3f} ms in one go, "
+                f"{sp['after_idle']['correct_ms_median']:.3f} ms when prepared before the wait"
+                if sp.get("after_idle") else "")
              + f"; optimizer reaches {100 * sp['ours_ratio_min']:.2f}% (min) / "
              f"{100 * sp['ours_ratio_median']:.2f}% (median) of the 201x201 grid max of the loop's objective "
              f"in {sp['ours_ms_median']:.1f} ms"]

@@ -900,6 +900,8 @@ class RunBelief:
         self.model = observation_model(gp)  # θ static, y = f(θ, x) + ε: paper Eqs. 6–7
         self.state = Gaussian(torch.tensor([pm], dtype=F64), torch.tensor([[pv]], dtype=F64))
         self.actions = torch.zeros(0, 2, dtype=F64)  # visited actions, one block each
+        self._version = 0  # updates so far: prepared work belongs to one state (and state object)
+        self._prepared = None
         if self.bias is not None:
             self._adjust = self.bias.white_cov - gp.params.noise_var * torch.eye(self.E, dtype=F64)
             self.comps = self.bias.components
@@ -1046,6 +1048,11 @@ class RunBelief:
         apart; the nugget bounds the condition number), and a solve through it agrees with a
         triangular solve to 2e-13 relative. A test checks both on 30 near-repeated actions.
         """
+        self._linv, self._sv, self._nug = self._stage_chol(grow)
+
+    def _stage_chol(self, grow, LFi: np.ndarray | None = None):
+        """:meth:`_commit_chol`'s writes, into the capacity buffers' rows beyond the stored actions
+        (nothing the current state reads): returns the views ``(L^{-1}, sqrt v, nugget)`` to commit."""
         G, LF, sv, nug = grow
         m, E = G.shape[0], LF.shape[0]
         # L^{-1} grows by the block row [-LF^{-1} W^T L^{-1}, LF^{-1}]
@@ -1054,11 +1061,11 @@ class RunBelief:
             Bi2 = np.zeros((max(m + E, 64, 2 * (0 if Bi is None else Bi.shape[0])),) * 2)
             Bi2[:m, :m] = self._linv
             self._Libuf = Bi = Bi2
-        LFi = _tri_inv_lower(LF)
+        if LFi is None:
+            LFi = _tri_inv_lower(LF)
         Bi[m:m + E, :m] = -LFi @ G.T  # W^T L^{-1} = G^T
         Bi[m:m + E, m:m + E] = LFi
         Bi[:m, m:m + E] = 0.0
-        self._linv = Bi[:m + E, :m + E]
         K = self._sv.shape[0]
         SB = self.__dict__.get("_svbuf")
         if SB is None or SB.shape[0] <= K:  # capacity buffers for sqrt v_c and the nugget (views)
@@ -1070,8 +1077,7 @@ class RunBelief:
             SB = SB2
         SB[K] = sv
         self._nugbuf[K] = nug
-        self._sv = SB[:K + 1]
-        self._nug = self._nugbuf[:K + 1]
+        return Bi[:m + E, :m + E], SB[:K + 1], self._nugbuf[:K + 1]
 
     def _predict(self, x: np.ndarray, in_place: bool = False):
         m, P, X, k, grow = self._extend(x, in_place)
@@ -1098,8 +1104,53 @@ class RunBelief:
         t = torch.from_numpy
         return Gaussian(t(m), t(P)), t(X), t(y_mean), t(S), t(C)
 
+    def prepare(self, x) -> None:
+        """Do now the part of the next update at action ``x`` that does not depend on the observation.
+
+        A Gaussian update's gain, covariance downdate and the offsets' new block depend on the
+        action only, and a robot knows the action seconds before its recording arrives (3 s settling
+        and 5 s recording in paper 000). After ``prepare(x)``, :meth:`update` with the same ``x``
+        (equal values) and no other update in between only forms the innovation and moves the
+        mean; the belief it gives is the one :meth:`update` alone gives (the same operations, to
+        rounding: the covariance downdate runs on a copy in a second buffer). The state is
+        untouched until then, and any other :meth:`update` discards the prepared work. A no-op for
+        a model without a noise model.
+        """
+        if self.bias is None:
+            return
+        xn = _np_vector(x, 2, "action").copy()
+        self._prepared = None
+        m, P, X, y_mean, S, C, grow = self._predict(xn, in_place=True)
+        Li, W, logdet = self._gain(S, C)
+        n2 = m.shape[0]
+        B = self._buf
+        spare = self.__dict__.get("_spare")
+        if spare is None or spare.shape != B.shape:
+            spare = torch.empty_like(B)
+        cov = spare[:n2, :n2]
+        cov.copy_(B[:n2, :n2])  # the state's covariance with the new block, as _predict wrote it
+        Wt = torch.from_numpy(W)
+        cov.addmm_(Wt.T, Wt, alpha=-1.0)
+        staged = None if grow is None else self._stage_chol(grow, _tri_inv_lower(grow[1]))
+        self._spare = spare
+        self._prepared = (xn, (self._version, self.state), m, X, y_mean, Li, W, logdet, spare, cov, staged)
+
+    def _gain(self, S: np.ndarray, C: np.ndarray):
+        """``(L^{-1}, W = L^{-1} C^T, log det S)`` with L the Cholesky factor of the innovation covariance."""
+        L = _chol_lower(S, "innovation covariance")
+        # L^{-1} once (E×E), then products: a triangular solve with n right-hand sides through
+        # scipy costs more in call overhead and copies than the arithmetic at these sizes
+        Li = _tri_inv_lower(L)
+        return Li, Li @ C.T, 2.0 * float(np.log(np.diag(L)).sum())
+
+    def _loglik(self, z: np.ndarray, logdet: float) -> float:
+        return float(-0.5 * (z @ z) - 0.5 * logdet - 0.5 * self.E * math.log(2 * math.pi))
+
     def update(self, x: torch.Tensor, y_model: torch.Tensor) -> float:
-        """Condition on the model-space observation ``y_model`` at action ``x``; returns log p(y)."""
+        """Condition on the model-space observation ``y_model`` at action ``x``; returns log p(y).
+
+        Uses the work of a :meth:`prepare` for the same action and state when there is one.
+        """
         if self.bias is None:
             from .viscosity import update_belief
 
@@ -1107,14 +1158,23 @@ class RunBelief:
             upd = update_belief(self.model, self.state, x, y_model)
             self.state = upd.filtered
             return float(upd.log_likelihood)
-        m, P, X, y_mean, S, C, grow = self._predict(_np_vector(x, 2, "action"), in_place=True)
-        L = _chol_lower(S, "innovation covariance")
-        # L^{-1} once (E×E), then products: a triangular solve with n right-hand sides through
-        # scipy costs more in call overhead and copies than the arithmetic at these sizes
-        Li = _tri_inv_lower(L)
-        W = Li @ C.T  # (E, n)
-        resid = _np_vector(y_model, self.E, "observation") - y_mean
-        z = Li @ resid
+        xn = _np_vector(x, 2, "action")
+        y = _np_vector(y_model, self.E, "observation")
+        prep, self._prepared = self._prepared, None
+        if (prep is not None and prep[1][0] == self._version and prep[1][1] is self.state
+                and np.array_equal(prep[0], xn)):
+            _, _, m, X, y_mean, Li, W, logdet, spare, cov, staged = prep
+            z = Li @ (y - y_mean)
+            self._spare, self._buf = self._buf, spare  # the downdated covariance's buffer is the state's now
+            self.state = Gaussian(torch.from_numpy(m + W.T @ z), cov)
+            if staged is not None:
+                self._linv, self._sv, self._nug = staged
+            self.actions = torch.from_numpy(X)
+            self._version += 1
+            return self._loglik(z, logdet)
+        m, P, X, y_mean, S, C, grow = self._predict(xn, in_place=True)
+        Li, W, logdet = self._gain(S, C)
+        z = Li @ (y - y_mean)
         # P ← P - W^T W in place in the buffer (one BLAS call on the strided corner, no n×n
         # temporaries). The result is symmetric to rounding (bitwise with the BLAS here); the small
         # matrices drawn from the state are symmetrized where they are factorized.
@@ -1126,7 +1186,8 @@ class RunBelief:
         if grow is not None:
             self._commit_chol(grow)
         self.actions = torch.from_numpy(X)
-        return float(-0.5 * (z @ z) - np.log(np.diag(L)).sum() - 0.5 * self.E * math.log(2 * math.pi))
+        self._version += 1
+        return self._loglik(z, logdet)
 
     def objective(self):
         """I(θ; y | x) for the next action, with each candidate's offsets given the history."""
