@@ -48,6 +48,7 @@ def test_update_equals_eqs_6_7(gp):
         assert isinstance(e, Estimate) and e.step == k + 1
         assert e.mean == pytest.approx(m_ref, abs=tol) and e.variance == pytest.approx(v_ref, abs=tol)
         assert e.update_ms >= 0 and e.select_ms >= 0
+        assert e.prepare_ms == 0.0  # no noise model: nothing to prepare, the update did all of it
         assert e.sd == math.sqrt(e.variance)
         lo, hi = e.interval95()
         assert (lo + hi) / 2 == pytest.approx(e.mean, abs=1e-15) and hi - lo == pytest.approx(2 * 1.959964 * e.sd)

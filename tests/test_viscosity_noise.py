@@ -381,6 +381,26 @@ def test_prepared_update_after_the_state_is_replaced(biased_gp):
     assert torch.equal(rb.state.mean, ref.state.mean) and torch.equal(rb.state.cov, ref.state.cov)
 
 
+def test_prepare_leaves_a_state_put_back_alone(biased_gp):
+    """A caller who keeps a state (no copy) and puts it back after a prepared update (the same action
+    again, so the blocks still match) finds it intact: the next prepare must not write into the
+    buffer it lives in (the buffer the swap made spare)."""
+    gp = biased_gp
+    xs, ys = _obs_sequence(3, 7)
+    rb, ref = RunBelief(gp, (1.5, 0.6)), RunBelief(gp, (1.5, 0.6))
+    rb.update(xs[0], ys[0])
+    ref.update(xs[0], ys[0])
+    saved = rb.state
+    mean0, cov0 = saved.mean.clone(), saved.cov.clone()
+    assert rb.prepare(xs[0])
+    rb.update(xs[0], ys[1])  # the same action: its block is reused, the state keeps its size
+    rb.state = saved
+    assert rb.prepare(xs[0])
+    assert torch.equal(rb.state.mean, mean0) and torch.equal(rb.state.cov, cov0)
+    assert rb.update(xs[0], ys[2]) == ref.update(xs[0], ys[2])
+    assert torch.equal(rb.state.mean, ref.state.mean) and torch.equal(rb.state.cov, ref.state.cov)
+
+
 def test_prepared_update_rejects_a_bad_observation_and_keeps_the_work(biased_gp):
     gp = biased_gp
     xs, ys = _obs_sequence(3, 6)

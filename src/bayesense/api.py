@@ -99,13 +99,20 @@ class ViscosityEstimator:
         this action only does the part that needs the observation: the rest runs here, before the
         robot shakes and records. An update with another action does the whole update.
         """
+        from .errors import BayesenseError
+
         sel = self._strategy.select(self.step_count + 1, self.belief, self._gen)
         self._last_select_ms = sel.select_ms
-        x = self.box.validate(sel.action)
+        x = torch.as_tensor(sel.action, dtype=torch.float64).detach().reshape(-1)
+        self._prepared_for, self._last_prepare_ms = None, 0.0
         t0 = time.perf_counter()
-        self._run.prepare(x)
-        self._prepared_for = x.numpy().copy()
-        self._last_prepare_ms = (time.perf_counter() - t0) * 1e3
+        try:
+            prepared = self._run.prepare(x)
+        except BayesenseError:  # the update will do all of it, and say what was wrong
+            prepared = False
+        if prepared:
+            self._prepared_for = x.numpy().copy()
+            self._last_prepare_ms = (time.perf_counter() - t0) * 1e3
         return float(x[0]), float(x[1])
 
     def update(self, action, observation) -> Estimate:

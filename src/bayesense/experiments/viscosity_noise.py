@@ -1104,7 +1104,7 @@ class RunBelief:
         t = torch.from_numpy
         return Gaussian(t(m), t(P)), t(X), t(y_mean), t(S), t(C)
 
-    def prepare(self, x) -> None:
+    def prepare(self, x) -> bool:
         """Do now the part of the next update at action ``x`` that does not depend on the observation.
 
         A Gaussian update's gain, covariance downdate and the offsets' new block depend on the
@@ -1114,10 +1114,10 @@ class RunBelief:
         mean; the belief it gives is the one :meth:`update` alone gives (the same operations, to
         rounding: the covariance downdate runs on a copy in a second buffer). The state is
         untouched until then, and any other :meth:`update` discards the prepared work. A no-op for
-        a model without a noise model.
+        a model without a noise model. Returns whether work was prepared.
         """
         if self.bias is None:
-            return
+            return False
         xn = _np_vector(x, 2, "action").copy()
         self._prepared = None
         m, P, X, y_mean, S, C, grow = self._predict(xn, in_place=True)
@@ -1125,7 +1125,8 @@ class RunBelief:
         n2 = m.shape[0]
         B = self._buf
         spare = self.__dict__.get("_spare")
-        if spare is None or spare.shape != B.shape:
+        if spare is None or spare.shape != B.shape or spare.data_ptr() == self.state.cov.data_ptr():
+            # (the last case: a state put back by the caller that lives in the spare buffer)
             spare = torch.empty_like(B)
         cov = spare[:n2, :n2]
         cov.copy_(B[:n2, :n2])  # the state's covariance with the new block, as _predict wrote it
@@ -1134,6 +1135,7 @@ class RunBelief:
         staged = None if grow is None else self._stage_chol(grow, _tri_inv_lower(grow[1]))
         self._spare = spare
         self._prepared = (xn, (self._version, self.state), m, X, y_mean, Li, W, logdet, spare, cov, staged)
+        return True
 
     def _gain(self, S: np.ndarray, C: np.ndarray):
         """``(L^{-1}, W = L^{-1} C^T, log det S)`` with L the Cholesky factor of the innovation covariance."""
