@@ -397,6 +397,8 @@ def test_sweep_segments_cut_where_the_argmax_frequency_jumps():
     assert V.sweep_segments(rows, 0.7) == [{"means": (0.0, 0.0), "f": (0.5, 0.5), "phi": (0.0, 0.0)}]
     assert V.sweep_segments(rows, 0.04) == []
     assert len(V.sweep_segments(rows, 0.2, tol_hz=0.015)) == 5  # 0.93 | 0.95 | 0.97 | 1.10, 1.09 | 0.40
+    assert V.format_span((-1e-9, 5.8), "+.1f") == "+0.0..+5.8"  # no "-0.0"
+    assert V.format_span((1.1, 1.1), ".3f") == "1.100" and V.format_span((0, 2.5), "g", " … ") == "0 … 2.5"
 
 
 def test_quick_config_is_smaller_than_the_default():

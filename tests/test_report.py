@@ -214,7 +214,8 @@ def test_viscosity_benchmark_report(tmp_path):
         {"mean": m, "variance": 0.2, "argmax": [f, a]} for m, f, a in ((0.0, 0.93, 2.0), (1.0, 0.95, 4.0), (3.0, 1.1, 22.0))]}
     html = R.viscosity_benchmark_report(tmp_path / "rep2", res, tmp_path / "bench").read_text()
     assert "Landscape argmax over beliefs" in html
-    assert "0.930 … 0.950" in html and "1.100 … 1.100" in html and "+22.0 … +22.0" in html
+    assert "0.930 … 0.950" in html and "+2.0 … +4.0" in html  # one value where the span is one
+    assert "<td>1.100</td>" in html and "<td>+22.0</td>" in html
 
 
 # ------------------------------------------------------------------------------------------------

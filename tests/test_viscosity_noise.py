@@ -357,11 +357,12 @@ def test_prepared_update_is_the_update(biased_gp):
             if t % 5 == 4:
                 rb.prepare(x)  # twice: the second replaces the first
         assert torch.equal(rb.state.mean, mean0) and torch.equal(rb.state.cov, cov0)
-        prepared_cov = rb._prepared[9]  # where the prepared downdate lies
+        prepared_cov = rb._prepared.cov  # where the prepared downdate lies
         ll = rb.update(x, y)
         assert ll == ll_ref
         _same_state(rb, ref)
         # the prepared path was taken exactly when the action matched (the state is that downdate)
+        assert rb.used_prepared == (t % 5 != 2)
         assert (rb.state.cov.data_ptr() == prepared_cov.data_ptr()) == (t % 5 != 2)
     assert rb.num_blocks == 28  # two repeats reused their blocks
 

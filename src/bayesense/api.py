@@ -89,7 +89,6 @@ class ViscosityEstimator:
         self.step_count = 0
         self._last_select_ms = 0.0
         self._last_prepare_ms = 0.0
-        self._prepared_for = None
 
     def next_action(self) -> tuple[float, float]:
         """The next action ``(frequency_hz, angle_deg)`` for the current belief.
@@ -104,15 +103,12 @@ class ViscosityEstimator:
         sel = self._strategy.select(self.step_count + 1, self.belief, self._gen)
         self._last_select_ms = sel.select_ms
         x = torch.as_tensor(sel.action, dtype=torch.float64).detach().reshape(-1)
-        self._prepared_for, self._last_prepare_ms = None, 0.0
         t0 = time.perf_counter()
         try:
-            prepared = self._run.prepare(x)
+            self._run.prepare(x)
         except BayesenseError:  # the update will do all of it, and say what was wrong
-            prepared = False
-        if prepared:
-            self._prepared_for = x.numpy().copy()
-            self._last_prepare_ms = (time.perf_counter() - t0) * 1e3
+            pass
+        self._last_prepare_ms = (time.perf_counter() - t0) * 1e3
         return float(x[0]), float(x[1])
 
     def update(self, action, observation) -> Estimate:
@@ -124,13 +120,12 @@ class ViscosityEstimator:
         if y.shape[0] != self.gp.output_dim:
             raise ShapeError(f"observation must have {self.gp.output_dim} values, got {y.shape[0]}")
         y = V.model_observation(self.gp, y.numpy(), x.numpy())
-        prepared = self._prepared_for is not None and bool((x.numpy() == self._prepared_for).all())
-        prepare_ms = self._last_prepare_ms if prepared else 0.0
-        self._prepared_for, self._last_prepare_ms = None, 0.0
         t0 = time.perf_counter()
         self._run.update(x, y)
         self.belief = self._run.theta
         ms = (time.perf_counter() - t0) * 1e3
+        prepare_ms = self._last_prepare_ms if self._run.used_prepared else 0.0
+        self._last_prepare_ms = 0.0
         self.step_count += 1
         return Estimate(float(self.belief.mean[0]), float(self.belief.cov[0, 0]), self.step_count, ms,
                         self._last_select_ms, prepare_ms)

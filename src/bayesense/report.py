@@ -170,7 +170,7 @@ def _belief_trace(run, path: Path) -> None:
 
 
 def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
-    from .experiments.viscosity import sweep_segments
+    from .experiments.viscosity import format_span, sweep_segments
 
     fig_dir = Path(fig_dir)
     paper = result["paper"]["mse_final"]
@@ -209,8 +209,8 @@ def viscosity_benchmark_report(out_dir, result: dict, fig_dir) -> Path:
                            v["argmax"]] for k, v in result.get("landscape_model", {}).items()])),
         *([Section("Landscape argmax over beliefs (GP, as Fig. 5)",
                    table=(["variance", "belief means", "argmax f Hz", "argmax φ deg"],
-                          [[v, f"{g['means'][0]:g} … {g['means'][1]:g}", f"{g['f'][0]:.3f} … {g['f'][1]:.3f}",
-                            f"{round(g['phi'][0], 1) + 0.0:+.1f} … {round(g['phi'][1], 1) + 0.0:+.1f}"]  # no "-0.0"
+                          [[v, format_span(g["means"], "g", " … "), format_span(g["f"], ".3f", " … "),
+                            format_span(g["phi"], "+.1f", " … ")]
                            for v in sw["variances"] for g in sweep_segments(sw["gp"], v)]))]
           if (sw := result.get("landscape_sweep")) else []),
         Section("Figures", images=[(captions.get(k, k), fig_dir / v) for k, v in figs.items()]),

@@ -677,6 +677,12 @@ def sweep_segments(rows: list[dict], variance: float, tol_hz: float = 0.05) -> l
              "phi": span([r["argmax"][1] for r in g])} for g in segs]
 
 
+def format_span(lo_hi, fmt: str, sep: str = "..") -> str:
+    """``"lo..hi"`` of a (lo, hi) pair in format ``fmt``, one value when both print alike (no "-0.0")."""
+    a, b = (f"{0.0 if float(f'{x:{fmt}}') == 0 else x:{fmt}}" for x in lo_hi)
+    return a if a == b else f"{a}{sep}{b}"
+
+
 def _botorch_peer(obj, box: ActionBox, time_cap_s: float, seed: int):
     """The same MI objective maximized with BoTorch's optimize_acqf (restarts, time limit)."""
     try:
@@ -709,6 +715,13 @@ def _replayed_belief(gp: GP, run: RunResult, steps: int) -> RunBelief:
     return rb
 
 
+def _replay_sequences(runs: list[RunResult]) -> list[list[tuple[torch.Tensor, torch.Tensor]]]:
+    """Each run's (action, observation) pairs as tensors (runs without recorded observations left out)."""
+    return [[(torch.tensor([st.frequency_hz, st.angle_deg], dtype=torch.float64),
+              torch.as_tensor(st.observation, dtype=torch.float64)) for st in r.steps]
+            for r in runs if all(st.observation is not None for st in r.steps)]
+
+
 def _replay_update_ms(gp: GP, runs: list[RunResult], repeats: int = 3) -> float | None:
     """Median belief-update time with the rig and the action search out of the loop.
 
@@ -716,9 +729,7 @@ def _replay_update_ms(gp: GP, runs: list[RunResult], repeats: int = 3) -> float 
     in the loop itself each update follows a simulated recording and an action search that evict
     the state from the cache, which is the other figure the benchmark reports.
     """
-    seqs = [[(torch.tensor([st.frequency_hz, st.angle_deg], dtype=torch.float64),
-              torch.as_tensor(st.observation, dtype=torch.float64)) for st in r.steps]
-            for r in runs if all(st.observation is not None for st in r.steps)]
+    seqs = _replay_sequences(runs)
     if not seqs:
         return None
     times = []
@@ -740,9 +751,7 @@ def _idle_update_ms(gp: GP, runs: list[RunResult], idle_s: float = 0.05, max_run
     with :meth:`RunBelief.prepare` before it and only the correction after. After a wait the caches
     and the CPU are cold, and every operation costs more than in a busy loop.
     """
-    seqs = [[(torch.tensor([st.frequency_hz, st.angle_deg], dtype=torch.float64),
-              torch.as_tensor(st.observation, dtype=torch.float64)) for st in r.steps]
-            for r in runs[:max_runs] if all(st.observation is not None for st in r.steps)]
+    seqs = _replay_sequences(runs)[:max_runs]
     if not seqs:
         return None
     whole, prep, corr = [], [], []
@@ -931,14 +940,11 @@ def format_benchmark(result: dict):
         return ", ".join(f"{k} max/median={v['max_over_median']:.1f} argmax=[{v['argmax'][0]:.3f}, {v['argmax'][1]:.2f}]"
                          for k, v in d.items())
 
-    def span(lo_hi, fmt):
-        a, b = (f"{0.0 if float(f'{x:{fmt}}') == 0 else x:{fmt}}" for x in lo_hi)  # no "-0.0"
-        return a if a == b else f"{a}..{b}"
-
     def sweep(rows, variances):
         out = []
         for v in variances:
-            segs = "; ".join(f"mean {span(g['means'], 'g')}: {span(g['f'], '.3f')} Hz, {span(g['phi'], '+.1f')} deg"
+            segs = "; ".join(f"mean {format_span(g['means'], 'g')}: {format_span(g['f'], '.3f')} Hz, "
+                             f"{format_span(g['phi'], '+.1f')} deg"
                              for g in sweep_segments(rows, v))
             out.append(f"  variance {v:g}: {segs}")
         return out

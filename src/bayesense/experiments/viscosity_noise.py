@@ -74,6 +74,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 import torch
@@ -859,6 +860,22 @@ def _tri_inv_lower(L: np.ndarray) -> np.ndarray:
     return Li
 
 
+class _Prepared(NamedTuple):
+    """:meth:`RunBelief.prepare`'s work for one action and state (what :meth:`RunBelief.update` needs)."""
+
+    x: np.ndarray
+    state: Gaussian  # the state it was prepared from (identity)
+    mean: np.ndarray  # the state's mean with the new offset block
+    actions: np.ndarray
+    y_mean: np.ndarray
+    Li: np.ndarray  # inverse Cholesky factor of the innovation covariance
+    W: np.ndarray  # Li C^T
+    logdet: float
+    buffer: torch.Tensor  # the spare buffer holding the downdated covariance
+    cov: torch.Tensor  # its corner
+    staged: tuple | None  # _stage_chol's views, None when a visited block is reused
+
+
 class RunBelief:
     r"""The belief of one estimation run over θ and, when the model has a noise model, the offsets.
 
@@ -900,8 +917,8 @@ class RunBelief:
         self.model = observation_model(gp)  # θ static, y = f(θ, x) + ε: paper Eqs. 6–7
         self.state = Gaussian(torch.tensor([pm], dtype=F64), torch.tensor([[pv]], dtype=F64))
         self.actions = torch.zeros(0, 2, dtype=F64)  # visited actions, one block each
-        self._version = 0  # updates so far: prepared work belongs to one state (and state object)
-        self._prepared = None
+        self._prepared: _Prepared | None = None  # RunBelief.prepare's work, for one action and state
+        self.used_prepared = False  # whether the last update used it
         if self.bias is not None:
             self._adjust = self.bias.white_cov - gp.params.noise_var * torch.eye(self.E, dtype=F64)
             self.comps = self.bias.components
@@ -1050,7 +1067,7 @@ class RunBelief:
         """
         self._linv, self._sv, self._nug = self._stage_chol(grow)
 
-    def _stage_chol(self, grow, LFi: np.ndarray | None = None):
+    def _stage_chol(self, grow):
         """:meth:`_commit_chol`'s writes, into the capacity buffers' rows beyond the stored actions
         (nothing the current state reads): returns the views ``(L^{-1}, sqrt v, nugget)`` to commit."""
         G, LF, sv, nug = grow
@@ -1061,8 +1078,7 @@ class RunBelief:
             Bi2 = np.zeros((max(m + E, 64, 2 * (0 if Bi is None else Bi.shape[0])),) * 2)
             Bi2[:m, :m] = self._linv
             self._Libuf = Bi = Bi2
-        if LFi is None:
-            LFi = _tri_inv_lower(LF)
+        LFi = _tri_inv_lower(LF)
         Bi[m:m + E, :m] = -LFi @ G.T  # W^T L^{-1} = G^T
         Bi[m:m + E, m:m + E] = LFi
         Bi[:m, m:m + E] = 0.0
@@ -1132,9 +1148,9 @@ class RunBelief:
         cov.copy_(B[:n2, :n2])  # the state's covariance with the new block, as _predict wrote it
         Wt = torch.from_numpy(W)
         cov.addmm_(Wt.T, Wt, alpha=-1.0)
-        staged = None if grow is None else self._stage_chol(grow, _tri_inv_lower(grow[1]))
         self._spare = spare
-        self._prepared = (xn, (self._version, self.state), m, X, y_mean, Li, W, logdet, spare, cov, staged)
+        self._prepared = _Prepared(xn, self.state, m, X, y_mean, Li, W, logdet, spare, cov,
+                                   None if grow is None else self._stage_chol(grow))
         return True
 
     def _gain(self, S: np.ndarray, C: np.ndarray):
@@ -1162,18 +1178,17 @@ class RunBelief:
             return float(upd.log_likelihood)
         xn = _np_vector(x, 2, "action")
         y = _np_vector(y_model, self.E, "observation")
+        # every update makes a new state object, so the identity check also says "no update since"
         prep, self._prepared = self._prepared, None
-        if (prep is not None and prep[1][0] == self._version and prep[1][1] is self.state
-                and np.array_equal(prep[0], xn)):
-            _, _, m, X, y_mean, Li, W, logdet, spare, cov, staged = prep
-            z = Li @ (y - y_mean)
-            self._spare, self._buf = self._buf, spare  # the downdated covariance's buffer is the state's now
-            self.state = Gaussian(torch.from_numpy(m + W.T @ z), cov)
-            if staged is not None:
-                self._linv, self._sv, self._nug = staged
-            self.actions = torch.from_numpy(X)
-            self._version += 1
-            return self._loglik(z, logdet)
+        self.used_prepared = prep is not None and prep.state is self.state and np.array_equal(prep.x, xn)
+        if self.used_prepared:
+            z = prep.Li @ (y - prep.y_mean)
+            self._spare, self._buf = self._buf, prep.buffer  # the downdated covariance's buffer is the state's now
+            self.state = Gaussian(torch.from_numpy(prep.mean + prep.W.T @ z), prep.cov)
+            if prep.staged is not None:
+                self._linv, self._sv, self._nug = prep.staged
+            self.actions = torch.from_numpy(prep.actions)
+            return self._loglik(z, prep.logdet)
         m, P, X, y_mean, S, C, grow = self._predict(xn, in_place=True)
         Li, W, logdet = self._gain(S, C)
         z = Li @ (y - y_mean)
@@ -1188,7 +1203,6 @@ class RunBelief:
         if grow is not None:
             self._commit_chol(grow)
         self.actions = torch.from_numpy(X)
-        self._version += 1
         return self._loglik(z, logdet)
 
     def objective(self):
