@@ -40,7 +40,7 @@ from bayesense.active import (
     optimize_action,
     scoring_grid_for,
 )
-from bayesense.active.optimize import _start_indices
+from bayesense.active.optimize import SCORE_PARTS, _start_indices
 from bayesense.errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 from bayesense.experiments.viscosity import BOX, FIRST_ACTION
 from bayesense.gaussian import Gaussian
@@ -130,6 +130,10 @@ def test_gaussian_mi_batched_equals_loop():
     # a batch of actions against one belief (the optimizer's case): broadcast belief_cov
     one = gaussian_mi(items[0][0], C, S)
     assert one.shape == (2, 3)
+    Cf, Sf = C.reshape(6, 2, 3), S.reshape(6, 3, 3)
+    for k, (_, _, _, J) in enumerate(items):
+        ref = float(gaussian_mi(items[0][0], Cf[k], Sf[k]))
+        assert float(one.reshape(-1)[k]) == pytest.approx(ref, abs=logdet_tol(J))
 
 
 def test_gaussian_mi_zero_information():
@@ -210,9 +214,11 @@ def test_objective_equals_full_moments_2d_theta():
     got = obj(x)
     ref = full_moment_mi(gp2, mu, Sig, x)
     assert torch.all((got - ref).abs() <= mi_roundoff_tol(obj, x)), (got - ref)
-    # the uncertain dims need not come first
-    obj_perm = InformationObjective(gp2, mu, Sig, uncertain_dims=[0, 1])
-    torch.testing.assert_close(obj_perm(x), got, rtol=0, atol=0)
+    # the uncertain dims need not come first: the same GP with its inputs ordered [f, φ, θ1, θ2]
+    perm = [2, 3, 0, 1]
+    gp_perm = gp2.with_params(support=gp2.params.support[:, perm], lengthscale=gp2.params.lengthscale[perm])
+    obj_perm = InformationObjective(gp_perm, mu, Sig, uncertain_dims=[2, 3])
+    assert torch.all((obj_perm(x) - got).abs() <= 2 * mi_roundoff_tol(obj, x)), obj_perm(x) - got
 
 
 def _fd_check(f, u0, noise, h=1e-3):
@@ -345,21 +351,70 @@ def test_optimize_maximum_on_the_boundary():
 
 @pytest.mark.parametrize("seed", [None, 7])
 def test_optimize_anytime_with_no_time(seed):
-    """A zero time cap returns the best scored start: the grid (and random points) argmax."""
+    """A zero time cap returns the best point of the scoring's first part: every SCORE_PARTS-th
+    point of the grid (and random points), a coarse cover of the box."""
     f = bump((0.77, 7.3), (0.15, 15.0))
     gen = None if seed is None else torch.Generator().manual_seed(seed)
     res = optimize_action(f, BOX, time_cap_s=0.0, grid_points=5, n_random=9, generator=gen)
     u = BOX.to_unit(BOX.grid(5))  # the scored points, exactly as the optimizer forms them
     if seed is not None:
         u = torch.cat([u, torch.rand(9, 2, generator=torch.Generator().manual_seed(seed), dtype=F64)])
-    cand = BOX.from_unit(u)
+    cand = BOX.from_unit(u)[::SCORE_PARTS]
     vals = f(cand)
     assert res.stopped_by == "time_cap" and res.iterations == 0
     assert res.evaluations == cand.shape[0]
     assert res.value == res.start_value == float(vals.max()) == float(f(res.x))
     assert res.x.tolist() == cand[int(vals.argmax())].tolist()
-    # the grid maximum up to the round trip through the unit cube
-    assert torch.allclose(res.x, BOX.grid(5)[int(vals[:25].argmax())], rtol=0, atol=4 * EPS * 25) or seed
+
+
+def _fake_clock(monkeypatch, step_s: float):
+    """Make optimize's clock advance by ``step_s`` at every reading (deterministic time)."""
+    import bayesense.active.optimize as opt
+
+    now = [0.0]
+
+    def clock():
+        now[0] += step_s
+        return now[0]
+
+    monkeypatch.setattr(opt.time, "perf_counter", clock)
+
+
+def test_optimize_time_cap_stops_the_ascent_and_returns_the_best_seen(monkeypatch):
+    """With a clock that advances 1 ms per reading, a 10 ms cap is hit after a known number of
+    steps: the result is the best value seen up to then, never below the best start, and equal to
+    an uncapped search stopped by max_iters at that step."""
+    f = bump((0.77, 7.3), (0.15, 15.0))
+    kw = dict(grid_points=5, n_random=0, lr=0.005, tol=0.0, patience=10**6)
+    _fake_clock(monkeypatch, 1e-3)
+    res = optimize_action(f, BOX, time_cap_s=0.010, **kw)
+    assert res.stopped_by == "time_cap"
+    assert res.evaluations == 25 + min(8, 25) * res.iterations
+    # readings: t0 = 1 ms (deadline 11 ms), two in the scoring (2, 3 ms), one before each step
+    # (4, 5, ... ms): the check before an 8th step reads 11 ms, so 7 steps
+    assert res.iterations == 7
+    ref = optimize_action(f, BOX, time_cap_s=math.inf, max_iters=res.iterations, **kw)
+    assert ref.stopped_by == "max_iters"
+    assert res.value == ref.value and res.x.tolist() == ref.x.tolist()
+    assert res.value >= res.start_value
+
+
+def test_optimize_time_cap_bounds_the_scoring(monkeypatch):
+    """A clock that jumps past the cap at the scoring's first part leaves the other parts unscored:
+    the best of the first part is returned."""
+    f = bump((0.77, 7.3), (0.15, 15.0))
+    _fake_clock(monkeypatch, 1.0)
+    res = optimize_action(f, BOX, time_cap_s=1.5, grid_points=9, n_random=0)
+    first = BOX.from_unit(BOX.to_unit(BOX.grid(9)))[::SCORE_PARTS]  # as the optimizer forms them
+    assert res.stopped_by == "time_cap" and res.iterations == 0 and res.evaluations == first.shape[0]
+    assert res.value == float(f(first).max())
+
+
+def test_optimize_time_cap_must_be_a_nonnegative_number():
+    f = bump((0.77, 7.3), (0.15, 15.0))
+    for bad in (-0.1, math.nan):
+        with pytest.raises(ConfigError, match="time_cap_s"):
+            optimize_action(f, BOX, time_cap_s=bad)
 
 
 def test_optimize_never_worse_than_its_starts_and_stays_in_box(gp):
@@ -535,6 +590,27 @@ def test_active_strategy_maximizes_mi(gp):
     assert sel.mi == pytest.approx(float(obj(sel.action.unsqueeze(0))[0]), rel=1e-12)
     assert sel.detail is not None and sel.detail.value == sel.mi
     assert inside(BOX, sel.action)
+    # against the maximum over a 201 x 201 grid of the box (the benchmark's reference)
+    grid_max = float(obj(BOX.grid(201)).max())
+    assert sel.mi >= 0.99 * grid_max
+
+
+def test_active_strategy_counts_building_the_objective_in_its_cap(gp, monkeypatch):
+    """The cap runs from the start of the selection: an objective that took longer than the cap
+    to build leaves the search no time (the scoring's first part only)."""
+    _fake_clock(monkeypatch, 1e-3)
+    import bayesense.active.optimize as opt
+
+    def slow_factory(belief):
+        for _ in range(600):  # 0.6 s on the fake clock, against a 0.5 s cap
+            opt.time.perf_counter()
+        return InformationObjective(gp, belief.mean, belief.cov)
+
+    s = ActiveStrategy(BOX, FIRST_ACTION, 20, gp=gp, time_cap_s=0.5, objective_factory=slow_factory)
+    b = Gaussian(torch.tensor([0.3], dtype=F64), torch.tensor([[0.2]], dtype=F64))
+    sel = s.select(2, b, torch.Generator().manual_seed(0))
+    assert sel.detail.stopped_by == "time_cap" and sel.detail.iterations == 0
+    assert sel.detail.evaluations < 0.3 * s.search(slow_factory(b), None, math.inf).evaluations
 
 
 def test_make_strategy_errors(gp):
@@ -626,13 +702,14 @@ class _WithGradient:
 
 
 def test_optimize_uses_an_objectives_own_gradient_and_follows_the_same_path():
-    """An objective with ``value_and_grad`` is scored once by value, then stepped with its own
-    gradient (no autograd through __call__); the search is the autograd one step for step."""
+    """An objective with ``value_and_grad`` is scored by value (in two calls: the scoring's first
+    part, then the rest, with no cap), then stepped with its own gradient (no autograd through
+    __call__); the search is the autograd one step for step."""
     c, w = (0.77, 7.3), (0.15, 15.0)
     own = _WithGradient(c, w)
     res = optimize_action(own, BOX, time_cap_s=math.inf, generator=torch.Generator().manual_seed(3))
     ref = optimize_action(bump(c, w), BOX, time_cap_s=math.inf, generator=torch.Generator().manual_seed(3))
-    assert own.calls["value"] == 1 and own.calls["value_and_grad"] == res.iterations >= 2
+    assert own.calls["value"] == 2 and own.calls["value_and_grad"] == res.iterations >= 2
     assert res.iterations == ref.iterations and res.stopped_by == ref.stopped_by
     torch.testing.assert_close(res.x, ref.x, rtol=0, atol=1e-12)
     assert res.value == pytest.approx(ref.value, rel=1e-14)

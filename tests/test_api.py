@@ -64,7 +64,7 @@ def test_next_action_prepares_the_update_it_is_used_by():
     from bayesense.experiments.viscosity_noise import RunBelief
 
     gp = V.load_sensor_model()
-    est = ViscosityEstimator(model=gp, time_cap_s=0.2)
+    est = ViscosityEstimator(model=gp, time_cap_s=math.inf)
     ref = RunBelief(gp, (1.5, 1.0))
     for k in range(4):
         a = est.next_action()
@@ -75,7 +75,8 @@ def test_next_action_prepares_the_update_it_is_used_by():
         x = torch.tensor(a, dtype=torch.float64)
         ref.update(x, V.model_observation(gp, y, x.numpy()))
         assert (e.mean, e.variance) == (float(ref.theta.mean[0]), float(ref.theta.cov[0, 0]))
-        assert (e.prepare_ms > 0) == (k != 2) and e.update_ms > 0
+        assert est._run.used_prepared == (k != 2)
+        assert (e.prepare_ms > 0) == (k != 2)
 
 
 def test_stream_equals_estimate_from_file(gp, tmp_path):

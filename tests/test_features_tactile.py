@@ -57,15 +57,18 @@ def test_pure_sinusoid_puts_its_power_in_its_bin(k):
 
 
 def test_sinusoid_on_a_bin_matches_the_hann_kernel():
-    # for a complex line at a bin frequency, |sum_n w_n e^{i 2 pi (f0 - fk) n / fs}|^2 is the Hann kernel;
-    # for a real sinusoid far from 0 Hz the negative-frequency image adds < 1e-3 relative here
+    # cos = (e^{+i} + e^{-i}) / 2: the bin power is |A + B|^2 / 4, A = sum_n w_n e^{i 2 pi (f0 - fk) n / fs}
+    # the Hann kernel of the line and B = sum_n w_n e^{-i 2 pi (f0 + fk) n / fs} its negative-frequency
+    # image (< 1e-3 of the kernel's peak here); exact up to rounding
     f0 = 1.8
     s = np.cos(2 * np.pi * f0 * t)
-    n = np.arange(T)
-    w = np.hanning(T)
-    kernel = np.abs((w[:, None] * np.exp(2j * np.pi * (f0 - FEATURE_FREQS_HZ) * n[:, None] / FS)).sum(0)) ** 2 / 4
+    n = np.arange(T)[:, None]
+    w = np.hanning(T)[:, None]
+    A = (w * np.exp(2j * np.pi * (f0 - FEATURE_FREQS_HZ) * n / FS)).sum(0)
+    B = (w * np.exp(-2j * np.pi * (f0 + FEATURE_FREQS_HZ) * n / FS)).sum(0)
     p = band_power(s[None], FS)[0]
-    np.testing.assert_allclose(p, kernel, rtol=2e-2, atol=1e-3 * kernel.max())
+    np.testing.assert_allclose(p, np.abs(A + B) ** 2 / 4, rtol=1e-9, atol=1e-12 * float(np.abs(A).max()) ** 2)
+    assert np.abs(B).max() < 0.032 * np.abs(A).max()  # the image's amplitude: < 1e-3 in power
 
 
 def test_pca_recovers_a_planted_component():

@@ -148,6 +148,39 @@ class OptimizeResult:
     start_value: float
 
 
+SCORE_PARTS = 4
+
+
+def _score(objective, X: torch.Tensor, deadline: float) -> tuple[torch.Tensor, int]:
+    """The objective at the scoring points ``X``, within the cap: ``(values (-inf where unscored), count)``.
+
+    The first part (every :data:`SCORE_PARTS`-th point, a coarse cover of the whole box) is always
+    scored; the rest in one batch when its time, extrapolated from the first part's, fits before
+    the deadline, else part by part with the deadline checked between parts. Values do not depend
+    on the batching (the objectives evaluate each point on its own).
+    """
+    n = X.shape[0]
+    vals = torch.full((n,), -math.inf, dtype=torch.float64)
+    parts = min(SCORE_PARTS, n)
+    with torch.no_grad():
+        t = time.perf_counter()
+        vals[0::parts] = objective(X[0::parts])
+        done = -(-n // parts)
+        if parts == 1:
+            return vals, done
+        now = time.perf_counter()
+        if now + (now - t) * (parts - 1) < deadline:
+            rest = torch.arange(n) % parts != 0
+            vals[rest] = objective(X[rest])
+            return vals, n
+        for i in range(1, parts):
+            if time.perf_counter() >= deadline:
+                break
+            vals[i::parts] = objective(X[i::parts])
+            done += X[i::parts].shape[0]
+    return vals, done
+
+
 def optimize_action(
     objective: Callable[[torch.Tensor], torch.Tensor],
     box: ActionBox,
@@ -176,6 +209,8 @@ def optimize_action(
             it too).
         box: the action box.
         time_cap_s: hard wall-clock cap (seconds); the best action seen so far is returned when hit.
+            It bounds the scoring too, except for its first part (:func:`_score`: a coarse cover
+            of the box, so that there is an action to return) and any single objective call.
         grid_points: points per dimension of the coarse scoring grid (an int, or one per dim;
             :func:`scoring_grid_for` sizes it from a GP's lengthscales).
         n_random: extra uniformly random scoring points (drawn with ``generator``).
@@ -224,10 +259,13 @@ def optimize_action(
         n_peak += extra.shape[0]
     if generator is not None and n_random > 0:
         cand = torch.cat([cand, torch.rand(n_random, box.dim, generator=generator, dtype=torch.float64)])
-    with torch.no_grad():
-        vals = objective(box.from_unit(cand))
-    evaluations = cand.shape[0]
+    vals, evaluations = _score(objective, box.from_unit(cand), deadline)
     best_i = int(torch.argmax(vals))
+    if evaluations < cand.shape[0]:  # the cap fell during the scoring: the best scored point
+        u_best = cand[best_i]
+        return OptimizeResult(x=box.from_unit(u_best).detach(), value=float(vals[best_i]),
+                              seconds=time.perf_counter() - t0, iterations=0, evaluations=evaluations,
+                              stopped_by="time_cap", start_value=float(vals[best_i]))
     best_val, best_u = float(vals[best_i]), cand[best_i].clone()
     start_value = best_val
     k = min(n_starts, cand.shape[0])

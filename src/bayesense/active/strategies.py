@@ -126,20 +126,23 @@ class ActiveStrategy(Strategy):
     objective_factory: object = None  # belief -> objective; default InformationObjective(gp, mean, cov)
     name: str = field(default="active", init=False)
 
-    def search(self, objective, generator: torch.Generator | None) -> OptimizeResult:
+    def search(self, objective, generator: torch.Generator | None, time_cap_s: float | None = None) -> OptimizeResult:
         """Maximize ``objective`` as this strategy does: the model's scoring grid (aligned with the
         objective's ``crease_nodes`` if it has any), the objective's suggested starts (if any), the
-        strategy's time cap and optimizer options."""
+        strategy's time cap (or ``time_cap_s``) and optimizer options."""
         opts = {"grid_points": scoring_grid_for(self.gp, self.box, align=getattr(objective, "crease_nodes", None)),
                 "candidates": getattr(objective, "suggested_starts", None), **self.optimizer_options}
-        return optimize_action(objective, self.box, time_cap_s=self.time_cap_s, generator=generator, **opts)
+        cap = self.time_cap_s if time_cap_s is None else time_cap_s
+        return optimize_action(objective, self.box, time_cap_s=cap, generator=generator, **opts)
 
     def _select(self, step, belief, generator, t0):
         if self.objective_factory is not None:
             objective = self.objective_factory(belief)
         else:
             objective = InformationObjective(self.gp, belief.mean, belief.cov)
-        res = self.search(objective, generator)
+        # the cap counts from the start of the selection: building the objective (its belief-only
+        # terms) is part of the step's time
+        res = self.search(objective, generator, max(0.0, self.time_cap_s - (time.perf_counter() - t0)))
         return Selection(res.x, (time.perf_counter() - t0) * 1e3, mi=res.value, detail=res)
 
 

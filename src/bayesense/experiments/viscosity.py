@@ -699,10 +699,11 @@ def _botorch_peer(obj, box: ActionBox, time_cap_s: float, seed: int):
         def forward(self, X):  # (b, q=1, d) -> (b,)
             return self.f(X[..., 0, :])
 
-    torch.manual_seed(seed)  # BoTorch's initial-condition sampler draws from the global generator
     bounds = torch.tensor([box.lower, box.upper], dtype=torch.float64)
-    t0 = time.perf_counter()
-    x, v = optimize_acqf(_MI(obj), bounds=bounds, q=1, num_restarts=8, raw_samples=64, timeout_sec=time_cap_s)
+    with torch.random.fork_rng():  # the caller's global generator is left as it was
+        torch.manual_seed(seed)  # BoTorch's initial-condition sampler draws from the global generator
+        t0 = time.perf_counter()
+        x, v = optimize_acqf(_MI(obj), bounds=bounds, q=1, num_restarts=8, raw_samples=64, timeout_sec=time_cap_s)
     return {"ms": (time.perf_counter() - t0) * 1e3, "mi": float(v), "x": x.reshape(-1).tolist()}
 
 
