@@ -30,7 +30,7 @@ import torch
 
 from bayesense.active import make_strategy
 from bayesense.active.optimize import optimize_action, scoring_grid_for
-from bayesense.errors import ConfigError, DataFileError, ModelFileError, OutOfDomainError
+from bayesense.errors import ConfigError, DataFileError, ModelFileError, NonFiniteError, OutOfDomainError
 from bayesense.experiments import viscosity as V
 from bayesense.gaussian import Gaussian
 from bayesense.models import GP
@@ -497,6 +497,63 @@ def test_botorch_peer_optimizes_the_same_objective_and_ours_is_not_worse():
         assert peer["mi"] >= 0.95 * grid_max
         ours = ours_search.search(obj, torch.Generator().manual_seed(t))
         assert ours.value >= 0.99 * peer["mi"]
+
+
+def test_model_observation_is_the_log_floor_then_the_whitening_at_the_action():
+    """The shipped model's observation transform, against its closed form: ln(y + c), centred and
+    divided by s(x) = exp(bilinear interpolation of the log-scale nodes); at a node s is the node's
+    value, at a cell's centre the geometric mean of its four corners."""
+    gp = V.load_sensor_model()
+    tr = gp.meta["observation_transform"]
+    wh = tr["whitening"]
+    c, F, A, L = (np.asarray(wh[k], float) for k in ("center", "f_nodes", "a_nodes", "log_scale"))
+    y = np.random.default_rng(4).dirichlet(np.ones(11))
+    for (f, a), log_s in (((F[3], A[5]), L[3, 5]),
+                          ((0.5 * (F[3] + F[4]), 0.5 * (A[5] + A[6])), L[3:5, 5:7].mean())):
+        got = V.model_observation(gp, y, np.array([f, a])).numpy()
+        ref = (np.log(y + tr["floor"]) - c) / math.exp(log_s)
+        np.testing.assert_allclose(got, ref, rtol=1e-13, atol=1e-13)
+    with pytest.raises(ConfigError, match="pass the action"):
+        V.model_observation(gp, y)
+    bad = y.copy()
+    bad[2] = np.nan
+    with pytest.raises(NonFiniteError, match="NaN"):
+        V.model_observation(gp, bad, np.array([0.5, 0.0]))
+    odd = GP(gp.params, gp.hyper, meta={**gp.meta, "observation_transform": {"name": "sqrt"}})
+    with pytest.raises(ModelFileError, match="unknown observation transform"):
+        V.model_observation(odd, y, np.array([0.5, 0.0]))
+    plain = GP(gp.params, gp.hyper, meta={k: v for k, v in gp.meta.items() if k != "observation_transform"})
+    assert V.model_observation(plain, y).numpy().tolist() == y.tolist()
+
+
+def test_models_that_are_not_viscosity_sensor_models_are_refused(gp):
+    """In memory as on disk: a model must name this experiment and map 3 inputs to 11 features."""
+    unnamed = GP(gp.params, gp.hyper, meta={k: v for k, v in gp.meta.items() if k != "experiment"})
+    with pytest.raises(ModelFileError, match="names no experiment"):
+        V.run_estimation(unnamed, 30.0, "random", 2)
+    from bayesense.models import GPHyper, build_params
+
+    X = torch.rand(30, 3, generator=torch.Generator().manual_seed(0), dtype=F64)
+    hyp = GPHyper.create([1.0, 1.0, 1.0], 1.0, 0.1, torch.zeros(2, dtype=F64))
+    few = GP(build_params(X, torch.sin(X[:, :2]), hyp, "exact"), meta={"experiment": V.EXPERIMENT})
+    with pytest.raises(ModelFileError, match="3 inputs.*11 features.*2 outputs"):
+        V.run_estimation(few, 30.0, "random", 2)
+
+
+def test_validation_split_holds_out_whole_grasp_sessions():
+    """Recordings of one grasp share its forces and gains: the held-out rows are whole sessions,
+    round(fraction × sessions) of them, fixed by the seed; without groups, round(fraction × rows) rows."""
+    groups = np.repeat(np.arange(40), 13)[:-5]  # 40 sessions, the last one short
+    for seed in (0, 1):
+        m = V._validation_mask(groups.size, 0.1, seed, groups).numpy()
+        held = np.unique(groups[m])
+        assert held.size == 4
+        assert all(m[groups == g].all() for g in held) and not m[~np.isin(groups, held)].any()
+        assert np.array_equal(m, V._validation_mask(groups.size, 0.1, seed, groups).numpy())
+    assert not np.array_equal(V._validation_mask(groups.size, 0.1, 0, groups).numpy(),
+                              V._validation_mask(groups.size, 0.1, 1, groups).numpy())
+    rows = V._validation_mask(groups.size, 0.1, 0).numpy()
+    assert int(rows.sum()) == round(0.1 * groups.size)
 
 
 def test_replayed_belief_is_the_runs_state():

@@ -36,3 +36,17 @@ def test_shipped_viscosity_model_loads_and_predicts_fresh_rig_data_as_recorded()
 @pytest.mark.skipif(not V.packaged_model_path().exists(), reason="no shipped viscosity model")
 def test_shipped_viscosity_model_is_the_default():
     assert V.default_model_path() == V.packaged_model_path()
+
+
+@pytest.mark.skipif(not V.packaged_model_path().exists(), reason="no shipped viscosity model")
+@pytest.mark.parametrize(("cst", "seed"), [(1.0, 61), (30.0, 62), (120.0, 63), (1200.0, 64), (8.0, 65), (400.0, 66)])
+def test_shipped_model_estimates_a_bottle_within_its_interval(cst, seed):
+    """End to end on the simulated rig (trained and unseen viscosities): 20 active steps leave the
+    truth within 3 posterior s.d. (a calibrated posterior misses that by chance in 0.3 % of runs;
+    the viscous end's known bias, ≈ −0.3 at s.d. ≈ 0.26, is inside it) and the interval narrower
+    than the prior's by a factor of ≥ 3 (s.d. 1 → ≤ 0.33; the benchmark's runs end at 0.25–0.28)."""
+    gp = V.load_sensor_model()
+    r = V.run_estimation(gp, cst, "active", 20, seed=seed, time_cap_s=math.inf)
+    sd = math.sqrt(r.final.variance)
+    assert abs(r.final.mean - math.log10(cst)) <= 3 * sd
+    assert sd <= 1 / 3

@@ -176,6 +176,32 @@ def test_centripetal_and_gravity_terms_put_power_at_2f():
     assert amp(1.2) > 5 * amp(1.5)
 
 
+@pytest.mark.parametrize("liquid", [GLYCERINE, WATER], ids=lambda liq: liq.name)
+@pytest.mark.parametrize("f", [0.4, 0.6])
+def test_tilt_moves_power_from_2f_to_1f_through_gravity(liquid, f):
+    """The axial force carries the weight's component M g cos(φ0 + A sin ωt). Its part odd in the
+    tilt, M g [cos(φ0 + a) − cos(−φ0 + a)] = −2 M g sin φ0 sin(A sin ωt), is a 1f line (plus odd
+    harmonics) that tilting adds; at φ0 = 0 the weight gives only even harmonics. The difference
+    of the recorded 1f lines at ±20° is that closed form; what remains is the slosh bob's own
+    tilt-odd motion (measured ≤ 0.1 % below 0.7 Hz; bound 1 %)."""
+    cfg = BottleRigConfig().without_noise()
+    rig = BottleRig(cfg)
+
+    def line(phi, freq, signal=None):
+        rec = rig.record(liquid, f, phi, 0, grasp=rig.new_grasp(0))
+        x = rec.truth.wrench[:, 1] if signal is None else signal(rec.times)
+        return (np.hanning(x.size) * (x - x.mean()) * np.exp(-2j * np.pi * freq * rec.times)).sum()
+
+    M, A = cfg.bottle_mass_kg + cfg.liquid_mass_kg, math.radians(cfg.amplitude_deg)
+    odd = lambda t: -2 * math.sin(math.radians(20.0)) * M * cfg.gravity_m_s2 * np.sin(A * np.sin(2 * math.pi * f * t))  # noqa: E731
+    ratio = (line(20.0, f) - line(-20.0, f)) / line(20.0, f, odd)
+    assert abs(ratio - 1) < 0.01
+    # so the tilt moves power between the 1f and 2f bands
+    r0 = abs(line(0.0, f)) / abs(line(0.0, 2 * f))
+    r20 = abs(line(20.0, f)) / abs(line(20.0, 2 * f))
+    assert r20 > 1.5 * r0
+
+
 # ---------------------------------------------------------------------------------------------
 # readings
 # ---------------------------------------------------------------------------------------------

@@ -28,7 +28,7 @@ import torch
 from .. import __version__
 from ..active import ActionBox, InformationObjective, make_strategy
 from ..errors import ConfigError, InsufficientDataError, ModelFileError, OutOfDomainError
-from ..features.tactile import FEATURE_LOG_FLOOR
+from ..features.tactile import FEATURE_LOG_FLOOR, N_FEATURES
 from ..filters import ExactMoments, GPConditional, StateSpaceModel, update
 from ..gaussian import Gaussian
 from ..models import GP, GPHyper, fit_gp, grid_inducing, load, save
@@ -242,17 +242,16 @@ def train_sensor_model(
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
 
 
-def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, folds: str = "all",
-                 noise_cov=None):
+def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, noise_cov=None):
     """Leave-one-liquid-out residuals → the model-discrepancy offset.
 
-    Each training level (``folds="all"``; ``"interior"``: only the inner ones) is predicted by the
-    model conditioned on the other levels only, with the fitted hyperparameters and pseudo-inputs
-    (:func:`bayesense.models.gp.build_params`); the residuals go to
+    Each training level is predicted by the model conditioned on the other levels only, with the
+    fitted hyperparameters and pseudo-inputs (:func:`bayesense.models.gp.build_params`); the
+    residuals go to
     :func:`.viscosity_noise.estimate_discrepancy`, one stratum per left-out liquid. None with fewer
     than 3 levels.
 
-    Why every fold, not only the interior ones (an unseen viscosity inside the trained range looks
+    Why every level, not only the interior ones (an unseen viscosity inside the trained range looks
     like an interpolation): the model's θ axis is not density-free. The three training liquids
     tie viscosity to density (water 998, motor oil 875, glycerine 1260 kg/m³), and the slosh mode
     moves with the fill height of 160 g, so an unseen liquid whose density departs from that tie
@@ -271,10 +270,8 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, fo
     levels = np.unique(np.round(th, 9))
     if levels.size < 3:
         return None
-    if folds not in ("all", "interior"):
-        raise ConfigError(f"folds must be 'all' or 'interior'; got {folds!r}")
     R, A, G, L, D, V = [], [], [], [], [], []
-    for lv in (levels if folds == "all" else levels[1:-1]):
+    for lv in levels:
         m = np.abs(th - lv) < 1e-8
         p = build_params(X[~m], Y[~m], gp.hyper, kind=gp.kind,
                          inducing=gp.params.support if gp.kind != "exact" else None)
@@ -480,8 +477,17 @@ def _check_steps(steps) -> int:
 
 
 def _check_model(gp: GP) -> None:
-    if gp.meta.get("experiment") not in (None, EXPERIMENT):
-        raise ModelFileError(f"the model is for experiment {gp.meta.get('experiment')!r}, not {EXPERIMENT!r}")
+    """Refuse a model that is not a viscosity sensor model: its meta must name the experiment (as
+    :func:`bayesense.io.load` requires of a file), and it must map [θ, f, φ] to the 11 features."""
+    exp = gp.meta.get("experiment")
+    if exp != EXPERIMENT:
+        raise ModelFileError(f"the model is for experiment {exp!r}, not {EXPERIMENT!r}" if exp is not None else
+                             f"the model's meta names no experiment; a {EXPERIMENT} sensor model needs "
+                             f"meta['experiment'] = {EXPERIMENT!r}")
+    D, E = gp.params.input_dim, gp.params.output_dim
+    if (D, E) != (3, N_FEATURES):
+        raise ModelFileError(f"a {EXPERIMENT} sensor model maps [log10 cSt, frequency, angle] (3 inputs) to "
+                             f"{N_FEATURES} features; this one has {D} inputs and {E} outputs")
 
 
 def check_run_options(viscosity_cst, strategy: str = "active", steps: int = 20, prior=PRIOR):
