@@ -300,3 +300,27 @@ def test_filter_data_refuses_pressures_outside_the_trained_range(model_dir, tmp_
     out.mkdir()
     rc = main(["softrobot", "filter", "--data", str(p), "--model", str(model_dir), "--json", str(out / "f.json")])
     _assert_refused(rc, capsys, ["row 13 (line 14)", "'pressure_kpa'", "80 kPa", "trained range"], out)
+
+
+def test_outputs_are_checked_first_and_never_replace_foreign_files(model_dir, tmp_path, capsys):
+    """Before any simulation or filtering: another program's file is refused, left as it was; a seed
+    outside 0 … 2^63 − 1 is refused on one line; an earlier export is replaced."""
+    notes = tmp_path / "notes.csv"
+    notes.write_text("a,b\n1,2\n")
+    for argv, needle in (
+        (["softrobot", "export-data", "--out", str(notes)], "is not a log export written by bayesense"),
+        (["softrobot", "filter", "--model", str(model_dir), "--json", str(notes)], "is not a JSON result"),
+        (["softrobot", "filter", "--model", str(model_dir), "--report", str(notes)], "is a file, not a folder"),
+        (["softrobot", "benchmark", "--quick", "--model", str(model_dir), "--out", str(notes)], "is a file"),
+        (["softrobot", "train", "--quick", "--out", str(notes)], "is a file, not a folder"),
+        (["softrobot", "filter", "--model", str(model_dir), "--seed", "-1"], "--seed"),
+    ):
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        lines = _err_lines(capsys)
+        assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], (argv, lines)
+        assert notes.read_text() == "a,b\n1,2\n"
+    log = tmp_path / "log.csv"
+    for _ in range(2):  # the second export replaces the first
+        assert main(["softrobot", "export-data", "--out", str(log), "--signal", "test1"]) == 0
+    assert log.read_text().splitlines()[0] == "time_s,pressure_kpa,sensor_v,angle_deg"

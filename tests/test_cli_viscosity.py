@@ -79,6 +79,23 @@ def assert_one_error_line(rc, err, *needles):
     (["--viscosity", "30", "--strategy", "bogus"], "bogus"),
     (["--viscosity", "30", "--prior-var", "0"], "prior"),
     ([], "--viscosity"),
+    (["--viscosity", "1e-3"], "[0.1, 10000] cSt"),
+    (["--viscosity", "30", "--steps", "99999999999999999999"], "1 … 200"),
+    (["--viscosity", "30", "--steps", "201"], "1 … 200"),
+    (["--viscosity", "30", "--seed", "-1"], "--seed"),
+    (["--viscosity", "30", "--seed", "99999999999999999999"], "--seed"),
+    (["--viscosity", "30", "--prior-mean", "400"], "prior mean must lie in [-1, 4]"),
+    (["--viscosity", "30", "--prior-var", "1e300"], "prior variance must be at most 100"),
+    (["--viscosity", "30", "--time-cap-ms", "0"], "time cap"),
+    (["--viscosity", "30", "--time-cap-ms", "-1"], "time cap"),
+    (["--viscosity", "30", "--time-cap-ms", "nan"], "time cap"),
+    (["--viscosity", "30", "--strategy", "grid", "--time-cap-ms", "100"], "grid strategy has none"),
+    (["--viscosity", "30", "--rate", "25"], "--rate"),
+    (["--observations", "x.csv", "--steps", "2", "--strategy", "grid"], "--strategy, --steps do not apply"),
+    (["--observations", "x.csv", "--seed", "3"], "--seed does not apply"),
+    (["--viscosity", "30", "--json", "/dev/null"], "not a regular file"),
+    (["--viscosity", "30", "--json", "/proc/x/y.json"], "cannot write into /proc"),
+    (["--viscosity", "30", "--report", "/proc/x/r"], "cannot write into /proc"),
 ])
 def test_estimate_bad_options(capsys, model_dir, args, needle):
     rc, _, err = run(capsys, "viscosity", "estimate", *args, "--model", str(model_dir))
@@ -122,7 +139,9 @@ def test_usage_errors_exit_2_without_traceback(capsys, model_dir):
     for argv in (["viscosity", "estimate", "--bogus"], ["viscosity", "estimate", "--steps", "abc"],
                  ["viscosity", "nosuchcommand"]):
         rc, _, err = run(capsys, *argv)
-        assert rc == 2 and "Traceback" not in err and "Error" in err, (argv, err)
+        assert rc == 2 and "Traceback" not in err, (argv, err)
+        lines = err.strip().splitlines()  # one line, like bayesense's own errors
+        assert len(lines) == 1 and lines[0].startswith("error: ") and "--help" in lines[0], (argv, err)
 
 
 def test_train_bad_options_leave_one_line(capsys, tmp_path, monkeypatch):
@@ -234,6 +253,46 @@ def test_estimate_json_equals_the_library_run(capsys, model_dir, tmp_path):
     assert (tmp_path / "rep" / "index.html").exists()
 
 
+def test_outputs_never_replace_what_bayesense_did_not_write(capsys, model_dir, tmp_path):
+    """Checked before the run: another program's file, a folder, the command's own input; an earlier
+    result is replaced; a report keeps the folder's other files."""
+    notes = tmp_path / "notes.txt"
+    notes.write_text("my notes")
+    base = ["viscosity", "estimate", "--viscosity", "30", "--steps", "2", "--model", str(model_dir)]
+    rc, out, err = run(capsys, *base, "--json", str(notes))
+    assert_one_error_line(rc, err, "is not a JSON result written by bayesense")
+    assert "step" not in out and notes.read_text() == "my notes"  # refused before the first step
+    model_file = model_dir / "model.safetensors"
+    before = model_file.read_bytes()
+    rc, _, err = run(capsys, *base, "--json", str(model_file))
+    assert_one_error_line(rc, err, "is also an input")
+    assert model_file.read_bytes() == before
+    res = tmp_path / "res.json"
+    for _ in range(2):  # a second run replaces the first run's result
+        rc, _, err = run(capsys, *base, "--json", str(res))
+        assert rc == 0, err
+    assert "bayesense_version" in json.loads(res.read_text())
+    proj = tmp_path / "proj"
+    (proj / "src").mkdir(parents=True)
+    (proj / "src" / "main.py").write_text("code")
+    rc, _, err = run(capsys, *base, "--report", str(proj))
+    assert rc == 0, err
+    assert (proj / "src" / "main.py").read_text() == "code" and (proj / "index.html").exists()
+    rc, _, err = run(capsys, *base, "--report", str(notes))
+    assert_one_error_line(rc, err, "is a file, not a folder")
+    assert notes.read_text() == "my notes"
+    rc, _, err = run(capsys, "viscosity", "train", "--out", str(notes), "--points", "30", "--kind", "fitc")
+    assert_one_error_line(rc, err, "is not a model file written by bayesense")
+    assert notes.read_text() == "my notes"
+
+
+def test_model_file_without_extension_loads(capsys, model_dir, tmp_path):
+    f = tmp_path / "mymodel"
+    f.write_bytes((model_dir / "model.safetensors").read_bytes())
+    rc, _, err = run(capsys, "viscosity", "estimate", "--viscosity", "30", "--steps", "1", "--model", str(f))
+    assert rc == 0, err
+
+
 def test_estimate_from_observations(capsys, model_dir, tmp_path):
     from bayesense.tables import write_csv
 
@@ -252,6 +311,17 @@ def test_estimate_from_observations(capsys, model_dir, tmp_path):
     bad.write_text("frequency_hz,angle_deg," + ",".join(f"y{k}" for k in range(11)) + "\n0.5,0,x" + ",0" * 10 + "\n")
     rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(bad), "--model", str(model_dir))
     assert_one_error_line(rc, err, "row 1", "y0")
+    # band powers are in [0, 1]: a negative or huge value names the file, row and column
+    for v in ("-0.1", "1e300"):
+        bad.write_text("frequency_hz,angle_deg," + ",".join(f"y{k}" for k in range(11)) + "\n0.5,0,0.1,"
+                       + v + ",0.1" * 9 + "\n")
+        rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(bad), "--model", str(model_dir))
+        assert_one_error_line(rc, err, str(bad), "row 1", "y1", "band powers")
+    # a logged action outside the box: the value as given (not rounded to the edge) and its row
+    bad.write_text("frequency_hz,angle_deg," + ",".join(f"y{k}" for k in range(11)) + "\n0.5,0" + ",0.05" * 11
+                   + "\n0.5,-25.0001" + ",0.05" * 11 + "\n")
+    rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(bad), "--model", str(model_dir))
+    assert_one_error_line(rc, err, str(bad), "(row 2)", "-25.0001", "outside the trained box")
 
 
 def test_benchmark_command_writes_json_figures_and_report(capsys, model_dir, tmp_path, monkeypatch):

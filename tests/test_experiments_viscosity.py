@@ -374,8 +374,9 @@ def test_benchmark_small(gp, tmp_path):
     assert [r["steps_replayed"] for r in rows[:2]] == [0, 0] and all(r["steps_replayed"] > 0 for r in rows[2:])
     assert len(rows) == 2 + cfg.optimality_beliefs
     figs = on_disk["figures"]
-    assert {"fig2_gp_slices", "fig4_variance", "fig4b_mse", "fig5_landscapes", "fig3_run",
-            "fig5c_argmax_sweep"} <= set(figs)
+    from bayesense.plots import VISCOSITY_FIGURES  # the names the CLI's --out check protects
+
+    assert set(figs) == set(VISCOSITY_FIGURES)
     for f in figs.values():
         data = (tmp_path / f).read_bytes()
         assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 1000

@@ -107,14 +107,49 @@ def test_figures_with_the_same_name_are_both_kept(tmp_path):
 
 
 def test_replacing_a_report(tmp_path, figs):
+    """The old report's files go (its figures that the new report lacks included); a file another
+    program put in the folder stays, byte for byte."""
     a, b = figs
     out = tmp_path / "rep"
     R.write_report(out, "old", sections(a, b), {"v": 1})
-    (out / "stale.txt").write_text("from the old report")
+    (out / "notes.txt").write_text("the user's own file")
     R.write_report(out, "new", [R.Section("only", "text")], {"v": 2})
-    assert sorted(p.name for p in out.iterdir()) == ["config.json", "index.html"]
+    assert sorted(p.name for p in out.iterdir()) == ["config.json", "index.html", "notes.txt"]
     assert "<h1>new</h1>" in (out / "index.html").read_text()
+    assert (out / "notes.txt").read_text() == "the user's own file"
     assert leftovers(tmp_path) == []
+
+
+def test_a_report_never_overwrites_what_bayesense_did_not_write(tmp_path, figs):
+    from bayesense.errors import OutputPathError
+
+    a, b = figs
+    # a folder with another program's index.html (or config.json) is refused, untouched
+    for name in ("index.html", "config.json"):
+        d = tmp_path / f"site-{name}"
+        d.mkdir()
+        (d / name).write_text("<html>my site</html>")
+        with pytest.raises(OutputPathError, match=f"holds a {name} that bayesense did not write"):
+            R.write_report(d, "t", sections(a, b), {})
+        assert sorted(p.name for p in d.iterdir()) == [name]
+        assert (d / name).read_text() == "<html>my site</html>"
+    # a file where the folder should be
+    f = tmp_path / "notes.txt"
+    f.write_text("notes")
+    with pytest.raises(OutputPathError, match="is a file, not a folder"):
+        R.write_report(f, "t", sections(a, b), {})
+    assert f.read_text() == "notes"
+    # a figure whose name another program's file holds is written under another name
+    d = tmp_path / "mixed"
+    d.mkdir()
+    (d / "a.png").write_bytes(b"someone else's picture")
+    html = R.write_report(d, "t", sections(a, b), {}).read_text()
+    assert (d / "a.png").read_bytes() == b"someone else's picture"
+    assert (d / "a-2.png").read_bytes() == a.read_bytes() and "(file: a-2.png)" in html
+    # ... and a second report into the same folder replaces its own a-2.png, not the other file
+    R.write_report(d, "t2", sections(a, b), {})
+    assert (d / "a.png").read_bytes() == b"someone else's picture"
+    assert sorted(p.name for p in d.iterdir()) == ["a-2.png", "a.png", "b.png", "config.json", "index.html"]
 
 
 @pytest.mark.parametrize("where", ["versions", "copy", "config"])

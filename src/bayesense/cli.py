@@ -31,15 +31,27 @@ app.add_typer(softrobot_app, name="softrobot")
 console = Console()
 err_console = Console(stderr=True)
 
-SEED_HELP = "Random seed: the simulated rig, data splits and random strategies all derive from it."
+SEED_HELP = ("Random seed (an integer 0 … 2^63 − 1): the simulated rig, data splits and random strategies all "
+             "derive from it.")
+SEED_MAX = 2**63 - 1
+MAX_STEPS_HELP = 200  # bayesense.experiments.viscosity.MAX_STEPS (not imported here: the CLI starts fast)
+
+
+def seed_option(default: int = 0, extra: str = ""):
+    """The --seed option of every command (range checked: numpy and torch take 0 … 2^63 − 1)."""
+    return typer.Option(default, "--seed", min=0, max=SEED_MAX, help=SEED_HELP + extra)
 
 
 def _write_json(path: Path | None, payload: dict) -> None:
+    """Write a JSON result (the path was checked by :func:`bayesense.outputs.check_json_output`
+    before the work); it records the bayesense version, which also marks the file as bayesense's."""
     if path is None:
         return
+    from . import __version__
     from .report import atomic_write_text
 
-    atomic_write_text(Path(path), json.dumps(payload, indent=2))
+    atomic_write_text(Path(path), json.dumps({**payload, "bayesense_version": payload.get("bayesense_version", __version__)},
+                                             indent=2))
     console.print(f"wrote {path}")
 
 
@@ -48,13 +60,17 @@ def _write_json(path: Path | None, payload: dict) -> None:
 # ------------------------------------------------------------------------------------------------
 @viscosity_app.command("train")
 def viscosity_train(
-    out: Path = typer.Option(None, "--out", help="Folder to write the sensor model into (model.safetensors). "
-                             "Default: the user model cache, which `estimate` and `benchmark` then use."),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    out: Path = typer.Option(None, "--out", help="Where to write the sensor model: a folder (model.safetensors "
+                             "inside it) or a file ending in .safetensors; an existing model there is replaced, any "
+                             "other file is refused. Default: the user model cache (BAYESENSE_CACHE, else "
+                             "~/.cache/bayesense), which `estimate` and `benchmark` use only when the package ships "
+                             "no model; pass --model to use it."),
+    seed: int = seed_option(),
     kind: str = typer.Option("auto", "--kind", help="Sparse GP approximation: 'fitc' (the paper's SPGP), "
                              "'vfe' (Titsias), or 'auto' = fit both and keep the one with the lower "
                              "validation NLL."),
-    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig (paper: 5070)."),
+    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig (paper: 5070; "
+                               "30 … 100000)."),
     data: Path = typer.Option(None, "--data", help="Train from your own table (CSV/Parquet) instead of the "
                               "simulated rig; see README 'Your own data'."),
     theta_col: str = typer.Option("log10_cst", "--theta-col", help="Column of the hidden parameter (with --data)."),
@@ -80,10 +96,14 @@ def viscosity_train(
     columns = {"theta_col": theta_col, "action_cols": action_cols, "feature_prefix": feature_prefix, "form": form,
                "texel_prefix": texel_prefix, "sample_col": sample_col, "group_col": group_col or None,
                "time_col": time_col or None, "rate_hz": rate}
+    V.check_kind(kind)
+    if data is None:
+        V.check_points(points)
+    target = V.check_model_output(out, inputs=[data])  # before the work: a bad path fails now, not after it
     with progress_bar("collect + fit", None, True) as adv:
         res = V.train_sensor_model(seed=seed, n_points=points, kind=kind, data=data, data_columns=columns,
                                    progress=adv)
-    path = V.save_sensor_model(res.model, out)
+    path = V.save_sensor_model(res.model, target)
     table = Table(title="validation split (held out)")
     for c in ("kind", "NLL / output", "RMSE", "fit s", "chosen"):
         table.add_column(c)
@@ -91,20 +111,24 @@ def viscosity_train(
         table.add_row(k, f"{m['nll']:.4f}", f"{m['rmse']:.5f}", f"{m['seconds']:.1f}", "yes" if k == res.model.kind else "")
     console.print(table)
     console.print(f"sensor model ({res.model.kind}, U={res.model.params.num_support}) written to {path}")
+    if out is None and V.default_model_path() != path:
+        console.print(f"(the commands' default model is the shipped one; use this one with --model {path})")
 
 
 @viscosity_app.command("export-data")
 def viscosity_export_data(
     out: Path = typer.Option(..., "--out", help="File to write (.csv, or .parquet with the 'data' extra)."),
-    raw: bool = typer.Option(False, "--raw", help="Write the raw form (one row per frame, texel0..texel53) instead "
+    raw: bool = typer.Option(False, "--raw", metavar="", help="Write the raw form (one row per frame, texel0..texel53) instead "
                              "of the feature form (one row per recording, y0..y10)."),
-    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig (paper: 5070)."),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig (paper: 5070; "
+                               "30 … 100000)."),
+    seed: int = seed_option(),
 ):
     """Write the simulated training set that `train --seed S --points N` uses, as a file for `train --data`."""
     from .progress import progress_bar
-    from .tables import export_viscosity_training_data
+    from .tables import check_viscosity_export, export_viscosity_training_data
 
+    check_viscosity_export(out, points, raw)
     with progress_bar("collect", points, True) as adv:
         path = export_viscosity_training_data(out, n_points=points, seed=seed, raw=raw, progress=adv)
     console.print(f"wrote {'raw' if raw else 'feature'} training data ({points} recordings) to {path}")
@@ -113,23 +137,34 @@ def viscosity_export_data(
 @viscosity_app.command("estimate")
 def viscosity_estimate(
     viscosity: float = typer.Option(None, "--viscosity", help="Kinematic viscosity of the simulated bottle's "
-                                    "liquid, in cSt (any value > 0; trained on 1, 120, 1200)."),
-    strategy: str = typer.Option("active", "--strategy", help="active | random | grid | frequency."),
-    steps: int = typer.Option(20, "--steps", help="Number of shake-and-record steps (paper: 20)."),
-    model: Path = typer.Option(None, "--model", help="Sensor-model folder or file; default: the default model."),
-    json_out: Path = typer.Option(None, "--json", help="Write the per-step results as JSON to this file."),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
-    time_cap_ms: float = typer.Option(500.0, "--time-cap-ms", help="Wall-clock cap of the active action search per step."),
-    prior_mean: float = typer.Option(1.5, "--prior-mean", help="Prior mean of log10 viscosity (cSt)."),
-    prior_var: float = typer.Option(1.0, "--prior-var", help="Prior variance of log10 viscosity."),
-    observations: Path = typer.Option(None, "--observations", help="Run the estimator over logged (action, "
-                                      "observation) rows from a CSV/Parquet file instead of the simulated rig."),
-    report: Path = typer.Option(None, "--report", help="Write an HTML report (index.html + figures) to this folder."),
+                                    "liquid, in cSt: 0.1 … 10000 (θ = log10 cSt in [-1, 4]); trained on 1, 120, "
+                                    "1200."),
+    strategy: str = typer.Option(None, "--strategy", help="How each next action is chosen: active (maximize the "
+                                 "mutual information, default), random (uniform over the box), grid (a grid "
+                                 "visited over the run) or frequency (a frequency sweep at 0°). Simulated runs only."),
+    steps: int = typer.Option(None, "--steps", help=f"Shake-and-record steps, 1 … {MAX_STEPS_HELP} (default 20, as "
+                              "the paper). Simulated runs only."),
+    model: Path = typer.Option(None, "--model", help="Sensor model: a folder holding model.safetensors or the file "
+                               "itself. Default: the model shipped with the package."),
+    json_out: Path = typer.Option(None, "--json", help="Write the per-step results as JSON to this file (an existing "
+                                  "bayesense JSON result there is replaced; any other file is refused)."),
+    seed: int = typer.Option(None, "--seed", min=0, max=SEED_MAX, help=SEED_HELP + " Simulated runs only (default 0)."),
+    time_cap_ms: float = typer.Option(None, "--time-cap-ms", help="Wall-clock cap of the active strategy's action "
+                                      "search per step, in ms (> 0; default 500, as the paper). Active strategy only."),
+    prior_mean: float = typer.Option(1.5, "--prior-mean", help="Prior mean of log10 viscosity (cSt), in [-1, 4]."),
+    prior_var: float = typer.Option(1.0, "--prior-var", help="Prior variance of log10 viscosity, in (0, 100]."),
+    observations: Path = typer.Option(None, "--observations", help="Run the estimator over logged steps from a "
+                                      "CSV/Parquet file instead of the simulated rig: feature form (one row per "
+                                      "step: frequency_hz, angle_deg, y0 … y10, the normalized band powers) or raw "
+                                      "form (one row per frame: sample, frequency_hz, angle_deg, texel columns)."),
+    report: Path = typer.Option(None, "--report", help="Write an HTML report (index.html + figures) into this "
+                                "folder; an earlier bayesense report there is replaced, other files are kept."),
     rate: float = typer.Option(None, "--rate", help="Frame rate (Hz) of raw --observations (one row per frame with "
-                               "a 'sample' column per step and texel columns); default 30."),
+                               "a 'sample' column per step and texel columns); default 30. With --observations only."),
 ):
     """One sequential estimation run: prints a live table (step, action, belief mean ± sd)."""
     from .experiments import viscosity as V
+    from .outputs import check_json_output, check_report_output
 
     if observations is not None and viscosity is not None:
         raise ConfigError("give either --viscosity (a simulated bottle) or --observations (logged data), not both")
@@ -137,32 +172,49 @@ def viscosity_estimate(
         raise ConfigError("give --viscosity CST (a simulated bottle) or --observations FILE (logged data)")
     # validate every option before the model is loaded: without --model that may train one first
     if observations is None:
+        if rate is not None:
+            raise ConfigError("--rate is the frame rate of raw --observations; it does not apply to a simulated bottle")
+        strategy = "active" if strategy is None else strategy
+        steps = 20 if steps is None else steps
+        seed = 0 if seed is None else seed
         V.check_run_options(viscosity, strategy, steps, (prior_mean, prior_var))
+        if time_cap_ms is not None and strategy != "active":
+            raise ConfigError(f"--time-cap-ms caps the active strategy's search; the {strategy} strategy has none")
+        time_cap_s = V.check_time_cap(500.0 if time_cap_ms is None else time_cap_ms, "ms") / 1e3
     else:
+        given = [n for n, v in (("--strategy", strategy), ("--steps", steps), ("--seed", seed),
+                                ("--time-cap-ms", time_cap_ms)) if v is not None]
+        if given:
+            raise ConfigError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --observations "
+                              "(the logged steps are the run)")
         V._check_prior((prior_mean, prior_var))
-    if rate is not None:
-        from .tables import check_frame_rate
+        if rate is not None:
+            from .tables import check_frame_rate
 
-        check_frame_rate(rate)
+            check_frame_rate(rate)
+    inputs = [observations, V._resolve(model) if model is not None else None]
+    json_out = check_json_output(json_out, inputs)
+    report = check_report_output(report, inputs)
     gp = V.load_sensor_model(model, progress_console=err_console)
-    table = Table(title=f"{strategy} estimation" + (f", true viscosity {viscosity:g} cSt" if viscosity else ""))
+    title = "logged estimation" if observations is not None else f"{strategy} estimation"
+    table = Table(title=title + (f", true viscosity {viscosity:g} cSt" if viscosity else ""))
     for c in ("step", "f [Hz]", "φ [deg]", "log10 cSt", "± sd", "cSt", "select ms"):
         table.add_column(c, justify="right")
 
     def on_step(rec):
         console.print(f"step {rec.step:2d}  f={rec.frequency_hz:.3f} Hz  φ={rec.angle_deg:+6.2f}°  "
                       f"belief {rec.mean:.3f} ± {rec.variance ** 0.5:.3f} log10 cSt "
-                      f"(≈{10 ** rec.mean:.3g} cSt)  select {rec.select_ms:.1f} ms")
+                      f"(≈{_cst(rec.mean)} cSt)  select {rec.select_ms:.1f} ms")
 
     if observations is not None:
         res = V.estimate_from_file(gp, observations, prior=(prior_mean, prior_var), on_step=on_step,
                                    columns={"rate_hz": rate} if rate is not None else None)
     else:
         res = V.run_estimation(gp, viscosity, strategy=strategy, steps=steps, seed=seed,
-                               prior=(prior_mean, prior_var), time_cap_s=time_cap_ms / 1e3, on_step=on_step)
+                               prior=(prior_mean, prior_var), time_cap_s=time_cap_s, on_step=on_step)
     for r in res.steps:
         table.add_row(str(r.step), f"{r.frequency_hz:.3f}", f"{r.angle_deg:+.2f}", f"{r.mean:.3f}",
-                      f"{r.variance ** 0.5:.3f}", f"{10 ** r.mean:.3g}", f"{r.select_ms:.1f}")
+                      f"{r.variance ** 0.5:.3f}", _cst(r.mean), f"{r.select_ms:.1f}")
     console.print(table)
     payload = res.to_json()
     _write_json(json_out, payload)
@@ -170,22 +222,36 @@ def viscosity_estimate(
         from .report import viscosity_run_report
 
         p = viscosity_run_report(report, res, config={"viscosity_cst": viscosity, "strategy": strategy,
-                                                      "steps": steps, "seed": seed, "model": str(model or "default")})
+                                                      "steps": steps, "seed": seed, "model": str(model or "default"),
+                                                      "observations": None if observations is None else str(observations)})
         console.print(f"report: {p}")
+
+
+def _cst(theta: float) -> str:
+    """10^θ cSt for display (a belief far outside the axis prints as a power of ten, never overflows)."""
+    return f"{10 ** theta:.3g}" if abs(theta) < 300 else f"1e{theta:+.0f}"
 
 
 @viscosity_app.command("benchmark")
 def viscosity_benchmark(
-    out: Path = typer.Option(Path("out/viscosity"), "--out", help="Folder for viscosity.json and the figures."),
-    quick: bool = typer.Option(False, "--quick", help="Small size (CI smoke run): fewer trials and steps."),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
-    model: Path = typer.Option(None, "--model", help="Sensor-model folder or file; default: the default model."),
-    report: Path = typer.Option(None, "--report", help="Also write an HTML report to this folder."),
+    out: Path = typer.Option(Path("out/viscosity"), "--out", help="Folder for viscosity.json and the figures (an "
+                             "earlier benchmark's files there are replaced; other files are kept)."),
+    quick: bool = typer.Option(False, "--quick", metavar="", help="Small size (CI smoke run): fewer trials and steps."),
+    seed: int = seed_option(),
+    model: Path = typer.Option(None, "--model", help="Sensor model: a folder holding model.safetensors or the file "
+                               "itself. Default: the model shipped with the package."),
+    report: Path = typer.Option(None, "--report", help="Also write an HTML report into this folder (an earlier "
+                                "bayesense report there is replaced; other files are kept)."),
 ):
     """The paper's strategy comparison over the four liquids, the information landscapes and the speed figures."""
     from .experiments import viscosity as V
+    from .outputs import check_report_output, check_results_output
+    from .plots import VISCOSITY_FIGURES
     from .progress import progress_bar
 
+    inputs = [V._resolve(model) if model is not None else None]
+    out = check_results_output(out, "viscosity.json", [f"{n}.png" for n in VISCOSITY_FIGURES], inputs)
+    report = check_report_output(report, inputs)
     gp = V.load_sensor_model(model, progress_console=err_console)
     cfg = V.BenchmarkConfig.quick() if quick else V.BenchmarkConfig()
     with progress_bar("viscosity benchmark", cfg.total_work(), True) as adv:
@@ -237,9 +303,16 @@ def main(argv: list[str] | None = None) -> int:
         err_console.print("aborted")
         return 130
     except Exception as exc:
-        # click/typer usage errors (bad option, missing value) know how to show themselves
+        # click/typer usage errors (bad option, missing value): one line, like ours; a command
+        # called with no arguments shows its help
         if hasattr(exc, "exit_code") and hasattr(exc, "show"):
-            exc.show()
+            if type(exc).__name__ == "NoArgsIsHelpError" or not hasattr(exc, "format_message"):
+                exc.show()
+                return int(exc.exit_code)
+            ctx = getattr(exc, "ctx", None)
+            where = f" (see `{ctx.command_path} --help`)" if ctx is not None else ""
+            err_console.print(f"[bold red]error:[/] {_one_line(exc.format_message())}{where}", highlight=False,
+                              soft_wrap=True)
             return int(exc.exit_code)
         if hasattr(exc, "exit_code"):  # click's Exit (e.g. after --help)
             return int(exc.exit_code)

@@ -10,7 +10,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from .cli import SEED_HELP, app, console, err_console
+from .cli import app, console, err_console, seed_option
 
 
 def run_demo(seed: int = 0, viscosity_cst: float = 300.0, signal: str = "test3", report_dir: Path | None = None,
@@ -122,18 +122,23 @@ def _demo_report(out: Path, active, random, ev, signal, methods, summary, models
 
 @app.command("demo")
 def demo(
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    seed: int = seed_option(),
     viscosity: float = typer.Option(300.0, "--viscosity", help="Viscosity of the demo bottle in cSt (not a training liquid)."),
     signal: str = typer.Option("test3", "--signal", help="Soft-robot test signal: test1 | test2 | test3 (test3 hides a +5 kPa offset)."),
     report: Path = typer.Option(Path("out/demo"), "--report", help="Folder for the HTML report (index.html + figures)."),
 ):
-    """Run both problems on built-in defaults and write a report: active viscosity estimation on a
-    bottle the model never saw, then soft-robot angle estimation with GPR+EKF and VaI+PF vs baselines."""
+    """Run both problems on built-in defaults and write a report.
+
+    Active viscosity estimation on a bottle the model never saw, then soft-robot angle estimation
+    with GPR+EKF and VaI+PF against the baselines."""
     from .errors import ConfigError
     from .experiments.viscosity import _check_viscosity
 
     if signal not in ("test1", "test2", "test3"):
         raise ConfigError(f"--signal must be test1, test2 or test3; got {signal!r}")
     _check_viscosity(viscosity)  # before any default model is loaded (or trained)
+    from .outputs import check_report_output
+
+    report = check_report_output(report)
     summary = run_demo(seed=seed, viscosity_cst=viscosity, signal=signal, report_dir=report)
     console.print(f"\nreport: [bold]{summary['report']}[/]  (finished in {summary['seconds']:.0f} s)")

@@ -13,7 +13,7 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from .cli import SEED_HELP, _write_json, console, err_console, softrobot_app
+from .cli import _write_json, console, err_console, seed_option, softrobot_app
 from .errors import ConfigError
 
 METHODS_HELP = ("Estimator(s) to run; repeat the option or separate by commas. One or more of: polyfit, "
@@ -90,9 +90,10 @@ def _log_columns(data: Path | None, rate: float | None, pressure_col, angle_col,
 @softrobot_app.command("train")
 def softrobot_train(
     out: Path = typer.Option(None, "--out", help="Folder to write the models into (GPs, CVAEs, PolyFit, RNN and "
-                             "models.json). Default: the user cache, which `filter` and `benchmark` then use."),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
-    quick: bool = typer.Option(False, "--quick", help="Tiny models on a short record (seconds; for smoke tests, "
+                             "models.json; earlier bayesense models there are replaced, other files kept). Default: "
+                             "the user cache, which `filter` and `benchmark` then use."),
+    seed: int = seed_option(),
+    quick: bool = typer.Option(False, "--quick", metavar="", help="Tiny models on a short record (seconds; for smoke tests, "
                                "not for estimation)."),
     data: Path = typer.Option(None, "--data", help=DATA_HELP_TRAIN),
     rate: float = typer.Option(None, "--rate", help=RATE_HELP),
@@ -112,12 +113,13 @@ def softrobot_train(
     if data is None and valid_fraction is not None:
         raise ConfigError("--valid-fraction only applies to a log given with --data")
     cfg = S.TrainConfig.quick() if quick else S.TrainConfig()
+    target = S.check_models_output(out if out is not None else S.user_model_dir(), inputs=[data])
     # read and check the whole file before any training; the models are written only once all succeeded
     records = None if data is None else D.read_training_log(
         data, rate_hz=r, columns=cols, valid_fraction=D.VALID_FRACTION if valid_fraction is None else valid_fraction)
     with progress_bar("softrobot train", len(S.TRAIN_STAGES), True) as adv:
         models = S.train_models(seed, cfg, progress=lambda s: adv(1), data=records)
-    path = S.save_models(models, out if out is not None else S.user_model_dir())
+    path = S.save_models(models, target)
     info = models.info
     where = "the rig's validation epoch" if records is None else f"the last {len(records.valid)} rows of {data}"
     table = Table(title=f"held-out accuracy on {where} (angle labels)")
@@ -155,13 +157,14 @@ def softrobot_export_data(
                                "test3 (run with its hidden offset and the rig seed `softrobot filter --seed` uses)."),
     angle: str = typer.Option("camera", "--angle", help="Angle column: camera (the noisy labels a lab records) | "
                               "truth (the simulator's true angle, the benchmark's reference)."),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    seed: int = seed_option(),
 ):
     """Write a simulated rig record as a log file that `train --data` and `filter --data` read."""
     from .experiments import softrobot_data as D
 
+    target = D.check_log_output(out)
     rec, off = D.simulated_log(signal, seed, angle)
-    D.write_log(out, rec)
+    D.write_log(target, rec)
     hidden = f"; hidden offset {off:+g} kPa (not in the file)" if off else ""
     console.print(f"wrote {out}: {len(rec)} rows at {rec.rate_hz:g} Hz, angle = {angle}{hidden}")
 
@@ -191,14 +194,22 @@ def softrobot_filter(
     csv_out: Path = typer.Option(None, "--csv", help="With --data: write the per-step estimates (time_s, inputs, "
                                  "<method>_mean_deg, <method>_var_deg2) to this CSV file."),
     report: Path = typer.Option(None, "--report", help="Write an HTML report (index.html + figures) to this folder."),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP),
+    seed: int = seed_option(),
 ):
     """Estimate the bending angle with the chosen methods: on your log (--data) or on the simulated rig."""
     from .experiments import softrobot as S
+    from .outputs import check_json_output, check_output_file, check_report_output, table_with_header
     from .progress import progress_bar
     from .sim.pneunet_data import TEST_OFFSETS, test_signals
 
     methods = _methods(method)
+    inputs = [data, pressure_csv, model]
+    json_out = check_json_output(json_out, inputs)
+    report = check_report_output(report, inputs)
+    if csv_out is not None and data is not None:
+        csv_out = check_output_file(csv_out, "--csv", table_with_header(
+            lambda n: n[:1] == ["time_s"] and any(c.endswith("_mean_deg") for c in n)), "a per-step estimates table",
+            inputs)
     if data is not None:
         if pressure_csv is not None:
             raise ConfigError("give either --data (your log) or --pressure-csv (a sequence for the simulated rig), not both")
@@ -280,15 +291,19 @@ def softrobot_benchmark(
                               "reports the mean and std over them."),
     out: Path = typer.Option(Path("out/softrobot"), "--out", help="Folder for softrobot.json and the figures "
                              "(fig8_data.png, fig10_estimates.png, fig12_particles.png)."),
-    quick: bool = typer.Option(False, "--quick", help="CI smoke size: one seed, 16 s of each test signal."),
+    quick: bool = typer.Option(False, "--quick", metavar="", help="CI smoke size: one seed, 16 s of each test signal."),
     model: Path = typer.Option(None, "--model", help=MODEL_HELP),
-    seed: int = typer.Option(0, "--seed", help=SEED_HELP + " Seeds used: SEED, SEED+1, ..."),
+    seed: int = seed_option(extra=" Seeds used: SEED, SEED+1, ..."),
     report: Path = typer.Option(None, "--report", help="Also write an HTML report (index.html + figures) to this folder."),
 ):
     """Table I of paper 001: nRMSE of the six estimators on the three tests, latency, coverage, figures."""
     from .experiments import softrobot as S
+    from .outputs import check_report_output, check_results_output
     from .progress import progress_bar
 
+    out = check_results_output(out, "softrobot.json", ["fig8_data.png", "fig10_estimates.png", "fig12_particles.png"],
+                               [model])
+    report = check_report_output(report, [model])
     cfg = S.BenchmarkConfig.quick() if quick else S.BenchmarkConfig(seeds=seeds)
     models, where = _load(model)
     with progress_bar("softrobot benchmark", (cfg.seeds * 3 + cfg.robustness_runs) * len(S.METHODS), True) as adv:

@@ -39,6 +39,10 @@ class DataFileError(BayesenseError, ValueError):
     """A user data file (CSV/Parquet) is malformed; the message names the row and column at fault."""
 
 
+class OutputPathError(BayesenseError, OSError):
+    """An output path cannot be written, or holds something bayesense did not write and will not overwrite."""
+
+
 class ConfigError(BayesenseError, ValueError):
     """An option has an invalid value (unknown method name, steps < 1, ...)."""
 

@@ -7,8 +7,10 @@ half-written model behind.
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -16,24 +18,35 @@ from pathlib import Path
 
 import torch
 
-from .errors import ModelFileError
+from .errors import ModelFileError, OutputPathError
 
 META_KEY = "bayesense"
 
 
 @contextmanager
 def atomic_file(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
-    """Yield a temporary path beside ``path``; on success it is made 0644 and renamed onto ``path``.
+    """Yield a temporary path beside ``path``; on success it is renamed onto ``path``.
 
-    On any error the temporary file is removed and ``path`` is left as it was (atomic write).
+    On any error the temporary file is removed and ``path`` is left as it was (atomic write). A
+    symbolic link is written through (its target is replaced, the link kept); an existing file
+    keeps its permissions, a new one is made 0644. A folder, a device or a pipe at ``path`` is
+    refused (:class:`~bayesense.errors.OutputPathError`), never replaced.
     """
     path = Path(path)
+    if path.is_symlink():
+        path = Path(os.path.realpath(path))
+    mode = 0o644  # mkstemp creates 0600; results and models are meant to be shared
+    if path.exists():
+        if not path.is_file():
+            raise OutputPathError(f"{path} is {'a folder' if path.is_dir() else 'not a regular file'}; "
+                                  "expected a file path to write")
+        mode = stat.S_IMODE(path.stat().st_mode)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=suffix)
     os.close(fd)
     try:
         yield tmp
-        os.chmod(tmp, 0o644)  # mkstemp creates 0600; results and models are meant to be shared
+        os.chmod(tmp, mode)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -48,9 +61,28 @@ def write_bundle(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta
         raise ValueError("bundle metadata needs 'format' and 'format_version'")
     path = Path(path)
     clean = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
+    meta = {**meta, CHECKSUM_KEY: tensors_sha256(clean)}
     with atomic_file(path, suffix=".safetensors") as tmp:
         save_file(clean, tmp, metadata={META_KEY: json.dumps(meta)})
     return path
+
+
+CHECKSUM_KEY = "tensors_sha256"
+
+
+def tensors_sha256(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the tensors' names, dtypes, shapes and bytes (in name order).
+
+    Stored in the header at write time and checked at read time: safetensors checks the header and
+    the sizes, not the values, so a flipped byte in a tensor would otherwise load as a different
+    model (and fail later, far from the cause, e.g. as a covariance that is not positive definite).
+    """
+    h = hashlib.sha256()
+    for k in sorted(tensors):
+        v = tensors[k].detach().contiguous().cpu()
+        h.update(f"{k}|{v.dtype}|{tuple(v.shape)}|".encode())
+        h.update(v.reshape(-1).view(torch.uint8).numpy().tobytes() if v.numel() else b"")
+    return h.hexdigest()
 
 
 def read_bundle(
@@ -90,6 +122,10 @@ def read_bundle(
     ver = meta.get("format_version")
     if not isinstance(ver, int) or ver < 1 or ver > max_version:
         raise ModelFileError(f"{path} has format version {ver!r}; this bayesense reads versions 1..{max_version}")
+    digest = meta.pop(CHECKSUM_KEY, None)  # files written before checksums were kept have none
+    if digest is not None and digest != tensors_sha256(tensors):
+        raise ModelFileError(f"{path} is corrupt: its tensors do not match the checksum written with them "
+                             "(the file was changed or damaged after it was saved)")
     return tensors, meta
 
 

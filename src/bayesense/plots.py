@@ -176,6 +176,10 @@ def viscosity_argmax_sweep(sweep: dict, path: Path, land: dict | None = None) ->
     return _save(fig, path)
 
 
+VISCOSITY_FIGURES = ("fig2_gp_slices", "fig3_run", "fig4_variance", "fig4b_mse", "fig5_landscapes",
+                     "fig5c_argmax_sweep")  # the benchmark's figure files (.png), as viscosity_figures names them
+
+
 def viscosity_figures(gp, runs: dict, figure_run, land_arrays: dict, out: Path, *, sweep: dict | None = None,
                       land: dict | None = None) -> dict:
     """Write Figs. 2–5 (+ MSE per step, + the landscape sweep when given) into ``out``; returns name → file."""

@@ -1,8 +1,8 @@
 """Self-contained HTML reports: figures embedded (base64 PNG) and copied beside, results tables,
 the configuration and seed, and the versions of the software used.
 
-Writes go to a temporary folder that is renamed into place at the end, so a failure never leaves a
-half-written report behind.
+Writes go to a temporary folder first, so a failure never leaves a half-written report behind,
+and never over files bayesense did not write (:func:`write_report`).
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
+from .outputs import REPORT_MARK
 
 
 def atomic_write_text(path: Path, text: str) -> Path:
@@ -70,9 +71,43 @@ figcaption{font-size:0.9em;color:#555}pre{background:#f7f7f7;padding:0.6em;overf
 """
 
 
-def write_report(out_dir, title: str, sections: list[Section], config: dict, summary: str = "") -> Path:
-    """Write ``out_dir/index.html`` plus the figures beside it; returns the index path."""
+def report_files_ok(out_dir) -> dict:
+    """The files a report writes under fixed names, each with the test that an existing one is
+    bayesense's (:func:`bayesense.outputs.check_output_dir`); figures are named per report and
+    never replace another program's file (:func:`write_report`)."""
+    from .outputs import is_bayesense_report
+
     out_dir = Path(out_dir)
+    return {"index.html": is_bayesense_report,
+            "config.json": lambda f: is_bayesense_report(f.parent / "index.html")}
+
+
+def _previous_figures(out_dir: Path) -> set[str]:
+    """The figure files the report already in ``out_dir`` (bayesense's) listed, if any."""
+    import re
+
+    from .outputs import is_bayesense_report
+
+    idx = out_dir / "index.html"
+    if not (idx.is_file() and is_bayesense_report(idx)):
+        return set()
+    text = idx.read_text(encoding="utf-8", errors="replace")
+    return {html.unescape(m) for m in re.findall(r"\(file: ([^)<]+)\)</figcaption>", text)}
+
+
+def write_report(out_dir, title: str, sections: list[Section], config: dict, summary: str = "") -> Path:
+    """Write ``out_dir/index.html`` plus the figures beside it; returns the index path.
+
+    Into a new folder, or one holding an earlier bayesense report: the new files replace the old
+    ones of the same names and the old report's figures that the new one does not have are removed;
+    nothing else in the folder is touched (a figure whose name another program's file holds is
+    written under another name). Everything is first written into a temporary folder, so a
+    failure there leaves ``out_dir`` as it was.
+    """
+    from .outputs import check_output_dir
+
+    out_dir = check_output_dir(out_dir, "report folder", report_files_ok(out_dir), probe=False)
+    old_figs = _previous_figures(out_dir)
     parent = out_dir.parent if str(out_dir.parent) else Path(".")
     parent.mkdir(parents=True, exist_ok=True)
     stage = Path(tempfile.mkdtemp(dir=parent, prefix=f".tmp-{out_dir.name}-"))
@@ -94,7 +129,13 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
                 if not img.exists():
                     continue
                 name, k = img.name, 2
-                while name in copied:  # two figures of the same name from different folders
+
+                def taken(n):  # by another figure of this report, or by a file that is not ours
+                    f = out_dir / n
+                    return n in copied or n in ("index.html", "config.json") or (
+                        (f.exists() or f.is_symlink()) and n not in old_figs)
+
+                while taken(name):
                     name, k = f"{img.stem}-{k}{img.suffix}", k + 1
                 copied.add(name)
                 shutil.copy2(img, stage / name)
@@ -104,17 +145,19 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
         parts.append("<h2>Configuration</h2><pre>" + html.escape(json.dumps(config, indent=2, default=str)) + "</pre>")
         parts.append("<h2>Versions</h2>" + _table_html(["package", "version"], [[k, v] for k, v in versions().items()]))
         doc = ("<!doctype html><html lang='en'><head><meta charset='utf-8'>"
-               f"<title>{html.escape(title)}</title><style>{CSS}</style></head><body>"
+               f"{REPORT_MARK}<title>{html.escape(title)}</title><style>{CSS}</style></head><body>"
                + "\n".join(parts) + "</body></html>")
         (stage / "index.html").write_text(doc, encoding="utf-8")
         (stage / "config.json").write_text(json.dumps(config, indent=2, default=str), encoding="utf-8")
-        if out_dir.exists():
-            backup = parent / f".old-{out_dir.name}-{os.getpid()}"
-            out_dir.rename(backup)
+        for f in stage.iterdir():
+            os.chmod(f, 0o644)
+        if not out_dir.exists():
             stage.rename(out_dir)
-            shutil.rmtree(backup, ignore_errors=True)
-        else:
-            stage.rename(out_dir)
+        else:  # figures and config first, the index last: a folder is a report with its index
+            for name in sorted(copied) + ["config.json", "index.html"]:
+                os.replace(stage / name, out_dir / name)
+            for name in old_figs - copied:
+                (out_dir / name).unlink(missing_ok=True)
     finally:
         if stage.exists():
             shutil.rmtree(stage, ignore_errors=True)

@@ -434,8 +434,19 @@ def read_viscosity_samples(path, *, theta_col: str | None = "log10_cst", action_
     require_columns(table, acols + fcols, "actions and the 11 feature columns")
     actions = np.column_stack([numeric_column(table, c) for c in acols])
     feats = _numeric_block(table, fcols)
+    _check_band_powers(table, feats, fcols)
     groups = _codes(_text_column(table, group_col)) if group_col and group_col in table.columns else None
     return ViscositySamples(theta, actions, feats, groups, "features", None, np.arange(table.num_rows))
+
+
+def _check_band_powers(table: Table, feats: np.ndarray, names: list[str]) -> None:
+    """The feature form holds the paper's normalized spectrum (band powers summing to 1): every value in [0, 1]."""
+    bad = np.argwhere((feats < 0) | (feats > 1 + 1e-9))
+    if bad.size:
+        i, j = bad[0]
+        where = table.where(i) if table.rows is not None else f"row {i + 1}"
+        raise DataFileError(f"{table.path}: {where} column '{names[j]}' is {feats[i, j]!r}; the features are band "
+                            "powers normalized over 1.35–2.9 Hz (each in [0, 1], a row summing to 1)")
 
 
 MIN_TRAINING_SAMPLES = 30
@@ -551,6 +562,33 @@ def viscosity_training_columns(data, *, raw: bool = False, frame_times=None) -> 
     return cols
 
 
+def _is_viscosity_training_header(names: list[str]) -> bool:
+    """The header of either form :func:`viscosity_training_columns` writes."""
+    feats = ["log10_cst", "frequency_hz", "angle_deg", "grasp_id"] + [f"y{k}" for k in range(11)]
+    raw = ["sample", "grasp_id", "log10_cst", "frequency_hz", "angle_deg", "time_s"]
+    return names == feats or (names[:6] == raw and len(names) > 6
+                              and names[6:] == [f"texel{k}" for k in range(len(names) - 6)])
+
+
+def check_viscosity_export(out, n_points, raw: bool = False) -> Path:
+    """Validate ``export-data``'s options before any recording: returns the path to write.
+
+    The file must end in .csv or .parquet, and may replace only an earlier export (a table with a
+    viscosity training header), never another file (:mod:`bayesense.outputs`).
+    """
+    from .experiments.viscosity import check_points
+    from .outputs import check_output_file, table_with_header
+
+    out = Path(out)
+    if out.is_dir():
+        raise ConfigError(f"--out {out} is a folder; give a file name ending in .csv or .parquet")
+    if out.suffix.lower() not in (".csv", ".txt", ".parquet", ".pq"):
+        raise ConfigError(f"--out must end in .csv or .parquet, got {out}")
+    check_points(n_points)
+    return check_output_file(out, "--out", table_with_header(_is_viscosity_training_header),
+                             "a training-data export")
+
+
 def export_viscosity_training_data(out, *, n_points: int = 5070, seed: int = 0, raw: bool = False,
                                    progress=None) -> Path:
     """Record the simulated training set (as ``train_sensor_model(seed, n_points)`` does) and write it.
@@ -563,13 +601,7 @@ def export_viscosity_training_data(out, *, n_points: int = 5070, seed: int = 0, 
     from .sim.bottle import BottleRig
     from .sim.bottle_data import collect_training_data
 
-    out = Path(out)
-    if out.is_dir():
-        raise ConfigError(f"--out {out} is a folder; give a file name ending in .csv or .parquet")
-    if out.suffix.lower() not in (".csv", ".txt", ".parquet", ".pq"):
-        raise ConfigError(f"--out must end in .csv or .parquet, got {out}")
-    if not (isinstance(n_points, int | np.integer) and n_points >= MIN_TRAINING_SAMPLES):
-        raise ConfigError(f"--points must be at least {MIN_TRAINING_SAMPLES}, got {n_points}")
+    out = check_viscosity_export(out, n_points, raw)
     rig = BottleRig()
     data = collect_training_data(n_points=n_points, seed=seed, progress=progress, rig=rig, keep_texels=raw)
     return write_table(out, viscosity_training_columns(data, raw=raw, frame_times=rig.frame_times()))

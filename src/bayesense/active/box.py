@@ -53,8 +53,9 @@ class ActionBox:
             d = idx[-1]
             label = self.names[d] if self.names else f"dim {d}"
             unit = f" {self.units[d]}" if self.units else ""
-            raise OutOfDomainError(
-                f"{name} {label}={float(x[idx]):.4g}{unit} is outside the trained box "
+            row = f" (row {idx[0] + 1})" if x.dim() == 2 and x.shape[0] > 1 else ""
+            raise OutOfDomainError(  # repr: a value just outside the box never prints as its edge
+                f"{name}{row} {label}={float(x[idx])!r}{unit} is outside the trained box "
                 f"[{self.lower[d]:g}, {self.upper[d]:g}]{unit}"
             )
         return x

@@ -126,6 +126,14 @@ class ActiveStrategy(Strategy):
     objective_factory: object = None  # belief -> objective; default InformationObjective(gp, mean, cov)
     name: str = field(default="active", init=False)
 
+    def __post_init__(self):
+        try:
+            cap = float(self.time_cap_s)
+        except (TypeError, ValueError):
+            cap = math.nan
+        if math.isnan(cap) or cap < 0:
+            raise ConfigError(f"time_cap_s must be a number of seconds >= 0 (inf: no cap), got {self.time_cap_s!r}")
+
     def search(self, objective, generator: torch.Generator | None, time_cap_s: float | None = None) -> OptimizeResult:
         """Maximize ``objective`` as this strategy does: the model's scoring grid (aligned with the
         objective's ``crease_nodes`` if it has any), the objective's suggested starts (if any), the

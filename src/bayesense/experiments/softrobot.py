@@ -516,6 +516,21 @@ def _sha256(path: Path) -> str:
     return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
+def check_models_output(out_dir, inputs=(), option: str = "--out") -> Path:
+    """Validate a model folder before training: new, or holding bayesense's files under the names
+    :func:`save_models` writes (which it replaces; other files in the folder stay)."""
+    from ..outputs import check_output_dir, is_bayesense_model
+
+    def manifest_ok(f: Path) -> bool:
+        try:
+            return json.loads(f.read_text(encoding="utf-8")).get("format") == MODELS_FORMAT
+        except (OSError, ValueError, AttributeError):
+            return False
+
+    return check_output_dir(out_dir, option, {MANIFEST: manifest_ok, **{n: is_bayesense_model for n in _FILES.values()}},
+                            inputs)
+
+
 def save_models(models: SoftRobotModels, out_dir) -> Path:
     """Write every model into ``out_dir`` (safetensors + JSON, never pickle) and a manifest ``models.json``.
 
@@ -1198,6 +1213,7 @@ def run_benchmark(models: SoftRobotModels, cfg: BenchmarkConfig | None = None, s
         checks["vai-pf_step_ms_le_2"] = bool(summary["vai-pf"]["step_ms_median"] <= 2.0)
     result = {
         "experiment": EXPERIMENT,
+        "bayesense_version": __version__,
         "methods": summary,
         "paper": {"nrmse_pct": {m: {k: {"mean": v[0], "std": v[1]} for k, v in t.items()} for m, t in PAPER_TABLE.items()},
                   "step_ms": PAPER_STEP_MS},

@@ -272,6 +272,19 @@ def check_pressure_range(record: Record, lo: float, hi: float, column: str = "pr
                             f"{lo:g}-{hi:g} kPa (refused, not clipped)")
 
 
+def check_log_output(path, option: str = "--out") -> Path:
+    """Validate where :func:`write_log` will write (before simulating): .csv or .parquet, new or an
+    earlier log export (a time, pressure and sensor header), never another file."""
+    from ..outputs import check_output_file, table_with_header
+
+    path = Path(path)
+    if path.suffix.lower() not in (".csv", ".txt", ".parquet", ".pq"):
+        raise ConfigError(f"{path}: write a .csv or a .parquet file (got {path.suffix or 'no extension'!r})")
+    d = LogColumns()
+    heads = ([d.time, d.pressure, d.sensor], [d.time, d.pressure, d.sensor, d.angle])
+    return check_output_file(path, option, table_with_header(lambda n: n in heads), "a log export")
+
+
 def write_log(path, record: Record, columns: LogColumns | None = None) -> Path:
     """Write a record as a log :func:`read_log` reads back bit for bit (CSV: shortest round-trip
     ``repr`` of every float; Parquet: float64 columns). Atomic: a temporary file renamed into place.

@@ -149,8 +149,7 @@ def train_sensor_model(
     * initial lengthscales :data:`INIT_LENGTHSCALE` (θ 1, f 0.05 Hz, φ 15°) instead of the data
       s.d., signal variance the target variance, noise a tenth of it.
     """
-    if kind not in ("auto", "fitc", "vfe"):
-        raise ConfigError(f"kind must be 'auto', 'fitc' or 'vfe'; got {kind!r}")
+    check_kind(kind)
     if data is not None:
         from ..tables import read_viscosity_training
 
@@ -160,8 +159,7 @@ def train_sensor_model(
         theta, actions, feats, groups = s.theta, s.actions, s.features, s.groups
         source = str(data)
     else:
-        if n_points < 30:
-            raise ConfigError(f"--points must be at least 30, got {n_points}")
+        check_points(n_points)
         from ..sim.bottle_data import collect_training_data
 
         d = collect_training_data(n_points=n_points, seed=seed, progress=progress)
@@ -346,8 +344,20 @@ def default_model_path() -> Path:
 
 
 def _resolve(path) -> Path:
+    """A model path: an existing file or a name ending in ``.safetensors`` is the file itself;
+    anything else is a folder holding ``model.safetensors``."""
     p = Path(path)
-    return p / "model.safetensors" if p.is_dir() or p.suffix == "" else p
+    if p.is_file() or (not p.is_dir() and p.suffix.lower() == ".safetensors"):
+        return p
+    return p / "model.safetensors"
+
+
+def check_model_output(out=None, inputs=()) -> Path:
+    """Validate where :func:`save_sensor_model` will write (before training): returns the file path."""
+    from ..outputs import check_output_file, is_bayesense_model
+
+    path = _resolve(out) if out is not None else _cache_dir() / "viscosity" / "model.safetensors"
+    return check_output_file(path, "--out", is_bayesense_model, "a model file", inputs)
 
 
 def save_sensor_model(gp: GP, out=None) -> Path:
@@ -446,13 +456,25 @@ class RunResult:
         return self.steps[-1]
 
 
+MAX_STEPS = 200  # the belief carries one offset block of 11 values per distinct action (paper: 20 steps)
+MAX_POINTS = 100_000  # training recordings (paper: 5070); the sparse GP's fit grows linearly beyond
+PRIOR_MEAN_RANGE = THETA_PLOT_RANGE  # log10 cSt: the belief axis, the simulator's 0.1 … 10000 cSt
+PRIOR_VAR_MAX = 100.0  # s.d. 10 decades: far broader than the axis; beyond it the moments lose precision
+
+
 def _check_viscosity(v) -> float:
+    from ..sim.bottle import VISCOSITY_DOMAIN_CST
+
     try:
         v = float(v)
     except (TypeError, ValueError) as exc:
         raise OutOfDomainError(f"viscosity must be a number in cSt, got {v!r}") from exc
     if not math.isfinite(v) or v <= 0:
         raise OutOfDomainError(f"viscosity must be a finite value > 0 cSt, got {v}")
+    lo, hi = VISCOSITY_DOMAIN_CST
+    if not lo <= v <= hi:
+        raise OutOfDomainError(f"viscosity must lie in [{lo:g}, {hi:g}] cSt (the simulated rig's range, "
+                               f"θ = log10 cSt in [{math.log10(lo):g}, {math.log10(hi):g}]), got {v:g}")
     return v
 
 
@@ -463,6 +485,11 @@ def _check_prior(prior) -> tuple[float, float]:
         raise ConfigError(f"prior must be (mean, variance) numbers, got {prior!r}") from exc
     if not (math.isfinite(m) and math.isfinite(v)) or v <= 0:
         raise ConfigError(f"prior must have a finite mean and a variance > 0, got mean={m}, variance={v}")
+    lo, hi = PRIOR_MEAN_RANGE
+    if not lo <= m <= hi:
+        raise ConfigError(f"prior mean must lie in [{lo:g}, {hi:g}] log10 cSt (0.1 … 10000 cSt), got {m:g}")
+    if v > PRIOR_VAR_MAX:
+        raise ConfigError(f"prior variance must be at most {PRIOR_VAR_MAX:g} (log10 cSt)², got {v:g}")
     return m, v
 
 
@@ -471,9 +498,41 @@ def _check_steps(steps) -> int:
         ok = int(steps) == steps
     except (TypeError, ValueError, OverflowError):
         ok = False
-    if not ok or steps < 1:
-        raise ConfigError(f"steps must be an integer ≥ 1, got {steps!r}")
+    if not ok or not 1 <= steps <= MAX_STEPS:
+        raise ConfigError(f"steps must be an integer in 1 … {MAX_STEPS}, got {steps!r} (each distinct action "
+                          "adds 11 values to the belief; the paper runs 20)")
     return int(steps)
+
+
+def check_points(n_points) -> int:
+    """Training recordings to collect: an integer in 30 … :data:`MAX_POINTS`."""
+    from ..tables import MIN_TRAINING_SAMPLES
+
+    try:
+        ok = int(n_points) == n_points
+    except (TypeError, ValueError, OverflowError):
+        ok = False
+    if not ok or not MIN_TRAINING_SAMPLES <= n_points <= MAX_POINTS:
+        raise ConfigError(f"--points must be an integer in {MIN_TRAINING_SAMPLES} … {MAX_POINTS}, got {n_points!r}")
+    return int(n_points)
+
+
+def check_kind(kind: str) -> str:
+    """The sparse-GP approximation to train: "fitc", "vfe" or "auto" (both, the better kept)."""
+    if kind not in ("auto", "fitc", "vfe"):
+        raise ConfigError(f"kind must be 'auto', 'fitc' or 'vfe'; got {kind!r}")
+    return kind
+
+
+def check_time_cap(value, unit: str = "s") -> float:
+    """An action-search time cap: a number > 0 (``math.inf``: none)."""
+    try:
+        v = float(value)
+    except (TypeError, ValueError) as exc:
+        raise ConfigError(f"the time cap must be a number of {unit} > 0, got {value!r}") from exc
+    if math.isnan(v) or v <= 0:
+        raise ConfigError(f"the time cap must be a number of {unit} > 0, got {value!r}")
+    return v
 
 
 def _check_model(gp: GP) -> None:
@@ -568,7 +627,7 @@ def estimate_from_file(gp: GP, path, *, prior=PRIOR, on_step=None, columns=None)
     actions, feats = read_viscosity_observations(path, **(columns or {}))
     pm, pv = _check_prior(prior)
     box = model_box(gp)
-    box.validate(torch.as_tensor(actions, dtype=torch.float64), name="logged action")
+    box.validate(torch.as_tensor(actions, dtype=torch.float64), name=f"{path}: logged action")
     rb = RunBelief(gp, (pm, pv))
     records = []
     for i in range(actions.shape[0]):
