@@ -525,3 +525,25 @@ def test_estimate_from_raw_observations_equals_the_feature_log(capsys, model_dir
     assert_one_error_line(rc, err, "row 2 (line 3) column 'time_s'")
     rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(raw), "--rate", "4")
     assert_one_error_line(rc, err, "frame rate")
+
+
+def test_ctrl_c_keeps_the_steps_already_made(capsys, model_dir, tmp_path, monkeypatch):
+    """An interrupted run exits 130 and its --json holds the steps made so far, marked as such."""
+    real = V.run_estimation
+
+    def interrupted(*a, on_step=None, **k):
+        def stop_after_3(rec):
+            on_step(rec)
+            if rec.step == 3:
+                raise KeyboardInterrupt
+        return real(*a, on_step=stop_after_3, **k)
+
+    monkeypatch.setattr(V, "run_estimation", interrupted)
+    out = tmp_path / "run.json"
+    rc, _, err = run(capsys, "viscosity", "estimate", "--viscosity", "30", "--steps", "10", "--model", str(model_dir),
+                     "--json", str(out))
+    assert rc == 130 and "aborted" in err
+    js = json.loads(out.read_text())
+    assert js["interrupted_after_step"] == 3 and [s["step"] for s in js["steps"]] == [1, 2, 3]
+    ref = real(V.load_sensor_model(model_dir), 30.0, "active", 3, 0)  # the same first steps as an uninterrupted run
+    assert [s["mean"] for s in js["steps"]] == [s.mean for s in ref.steps]

@@ -7,6 +7,7 @@ on stderr and exit code 2; nothing prints a traceback.
 from __future__ import annotations
 
 import json
+import math
 import sys
 from pathlib import Path
 
@@ -201,17 +202,28 @@ def viscosity_estimate(
     for c in ("step", "f [Hz]", "φ [deg]", "log10 cSt", "± sd", "cSt", "select ms"):
         table.add_column(c, justify="right")
 
+    done = []
+
     def on_step(rec):
+        done.append(rec)
         console.print(f"step {rec.step:2d}  f={rec.frequency_hz:.3f} Hz  φ={rec.angle_deg:+6.2f}°  "
                       f"belief {rec.mean:.3f} ± {rec.variance ** 0.5:.3f} log10 cSt "
                       f"(≈{_cst(rec.mean)} cSt)  select {rec.select_ms:.1f} ms")
 
-    if observations is not None:
-        res = V.estimate_from_file(gp, observations, prior=(prior_mean, prior_var), on_step=on_step,
-                                   columns={"rate_hz": rate} if rate is not None else None)
-    else:
-        res = V.run_estimation(gp, viscosity, strategy=strategy, steps=steps, seed=seed,
-                               prior=(prior_mean, prior_var), time_cap_s=time_cap_s, on_step=on_step)
+    try:
+        if observations is not None:
+            res = V.estimate_from_file(gp, observations, prior=(prior_mean, prior_var), on_step=on_step,
+                                       columns={"rate_hz": rate} if rate is not None else None)
+        else:
+            res = V.run_estimation(gp, viscosity, strategy=strategy, steps=steps, seed=seed,
+                                   prior=(prior_mean, prior_var), time_cap_s=time_cap_s, on_step=on_step)
+    except KeyboardInterrupt:  # keep the steps already made (Ctrl-C on a long run)
+        if json_out is not None and done:
+            part = V.RunResult("logged" if observations is not None else strategy,
+                               None if viscosity is None else math.log10(viscosity), (prior_mean, prior_var),
+                               done, seed)
+            _write_json(json_out, {**part.to_json(), "interrupted_after_step": done[-1].step})
+        raise
     for r in res.steps:
         table.add_row(str(r.step), f"{r.frequency_hz:.3f}", f"{r.angle_deg:+.2f}", f"{r.mean:.3f}",
                       f"{r.variance ** 0.5:.3f}", _cst(r.mean), f"{r.select_ms:.1f}")
@@ -321,6 +333,8 @@ def main(argv: list[str] | None = None) -> int:
         err_console.print(f"[bold red]internal error:[/] {type(exc).__name__}: {_one_line(exc)} "
                           "(set BAYESENSE_DEBUG=1 for the traceback)", highlight=False, soft_wrap=True)
         return 1
+    if rv == 130:  # typer turns Ctrl-C into exit code 130
+        err_console.print("aborted")
     return int(rv) if isinstance(rv, int) else 0
 
 
