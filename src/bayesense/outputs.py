@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -29,7 +30,8 @@ Predicate = Callable[[Path], bool]
 
 
 def is_bayesense_json(path: Path) -> bool:
-    """An empty file, or a JSON object holding ``bayesense_version`` (every JSON result bayesense writes)."""
+    """An empty file, or a JSON object holding ``bayesense_version`` (every JSON result bayesense
+    writes) or naming one of its experiments (benchmark results written before the version was)."""
     try:
         if path.stat().st_size == 0:
             return True
@@ -37,7 +39,7 @@ def is_bayesense_json(path: Path) -> bool:
             d = json.load(f)
     except (OSError, ValueError):
         return False
-    return isinstance(d, dict) and "bayesense_version" in d
+    return isinstance(d, dict) and ("bayesense_version" in d or d.get("experiment") in ("viscosity", "softrobot"))
 
 
 def is_bayesense_model(path: Path) -> bool:
@@ -62,10 +64,10 @@ def is_bayesense_report(path: Path) -> bool:
             head = f.read(4096)
     except OSError:
         return False
-    return REPORT_MARK in head
+    return REPORT_MARK in head or re.search(r"<p>Generated [0-9T:-]+ by bayesense [^<]*\.</p>", head) is not None
 
 
-REPORT_MARK = '<meta name="generator" content="bayesense">'
+REPORT_MARK = '<meta name="generator" content="bayesense">'  # reports before it: their "Generated … by bayesense" line
 
 
 def table_with_header(header_ok: Callable[[list[str]], bool]) -> Predicate:
