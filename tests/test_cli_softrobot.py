@@ -324,3 +324,25 @@ def test_outputs_are_checked_first_and_never_replace_foreign_files(model_dir, tm
     for _ in range(2):  # the second export replaces the first
         assert main(["softrobot", "export-data", "--out", str(log), "--signal", "test1"]) == 0
     assert log.read_text().splitlines()[0] == "time_s,pressure_kpa,sensor_v,angle_deg"
+
+
+def test_a_result_never_lands_in_the_model_folder_it_reads(model_dir, tmp_path, capsys):
+    """--json inside the --model folder (e.g. over its manifest) is refused before any filtering;
+    so is a --csv that is also the --json, and a --csv that is not .csv/.parquet."""
+    before = (model_dir / "models.json").read_bytes()
+    log = tmp_path / "log.csv"
+    assert main(["softrobot", "export-data", "--out", str(log), "--signal", "test1"]) == 0
+    for argv, needle in (
+        (["softrobot", "filter", "--model", str(model_dir), "--json", str(model_dir / "models.json")],
+         "is inside an input of this command"),
+        (["softrobot", "filter", "--model", str(model_dir), "--data", str(log), "--json", str(tmp_path / "e.csv"),
+          "--csv", str(tmp_path / "e.csv")], "name the same file"),
+        (["softrobot", "filter", "--model", str(model_dir), "--data", str(log), "--csv", str(tmp_path / "e.tsv")],
+         "write a .csv or a .parquet file"),
+    ):
+        capsys.readouterr()
+        assert main(argv) == 2, argv
+        lines = _err_lines(capsys)
+        assert len(lines) == 1 and needle in lines[0], (argv, lines)
+    assert (model_dir / "models.json").read_bytes() == before
+    S.load_models(model_dir)

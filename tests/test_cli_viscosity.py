@@ -265,7 +265,7 @@ def test_outputs_never_replace_what_bayesense_did_not_write(capsys, model_dir, t
     model_file = model_dir / "model.safetensors"
     before = model_file.read_bytes()
     rc, _, err = run(capsys, *base, "--json", str(model_file))
-    assert_one_error_line(rc, err, "is also an input")
+    assert_one_error_line(rc, err, "is an input of this command")
     assert model_file.read_bytes() == before
     res = tmp_path / "res.json"
     for _ in range(2):  # a second run replaces the first run's result
@@ -453,7 +453,7 @@ def test_export_data_parquet_and_bad_options(capsys, tmp_path):
         assert a.form == b.form == ("raw" if raw else "features")
         np.testing.assert_array_equal(a.features, b.features)
         np.testing.assert_array_equal(a.groups, b.groups)
-    for args, needle in ((["--points", "10"], "points"), (["--out", str(tmp_path / "x.json")], ".csv or .parquet"),
+    for args, needle in ((["--points", "10"], "points"), (["--out", str(tmp_path / "x.json")], "a .csv or a .parquet"),
                          (["--out", str(tmp_path)], "folder")):
         argv = ["viscosity", "export-data", "--out", str(tmp_path / "bad.csv"), *args]
         rc, _, err = run(capsys, *argv)
@@ -547,3 +547,21 @@ def test_ctrl_c_keeps_the_steps_already_made(capsys, model_dir, tmp_path, monkey
     assert js["interrupted_after_step"] == 3 and [s["step"] for s in js["steps"]] == [1, 2, 3]
     ref = real(V.load_sensor_model(model_dir), 30.0, "active", 3, 0)  # the same first steps as an uninterrupted run
     assert [s["mean"] for s in js["steps"]] == [s.mean for s in ref.steps]
+
+
+def test_paths_print_as_given(capsys, model_dir, tmp_path):
+    """A path with rich-markup brackets prints literally (it is not markup), and nothing fails."""
+    out = tmp_path / "run[bold]x[/].json"
+    rc, stdout, err = run(capsys, "viscosity", "estimate", "--viscosity", "30", "--steps", "1", "--model",
+                          str(model_dir), "--json", str(out))
+    assert rc == 0, err
+    assert f"wrote {out}" in stdout.replace("\n", "") and out.exists()
+
+
+def test_outputs_of_one_estimate_must_not_collide(capsys, model_dir, tmp_path):
+    rep = tmp_path / "rep"
+    for json_out, needle in ((rep / "config.json", "writes a file of that name"), (rep, "name the same path")):
+        rc, out, err = run(capsys, "viscosity", "estimate", "--viscosity", "30", "--steps", "2", "--model",
+                           str(model_dir), "--json", str(json_out), "--report", str(rep))
+        assert_one_error_line(rc, err, needle)
+        assert "step" not in out and not rep.exists()

@@ -1,7 +1,7 @@
 """Tests of bayesense.report: self-contained HTML reports written atomically.
 
 Reference answers: the embedded base64 images decode to the exact bytes of the figures, the
-copies beside index.html are byte-identical, config.json equals the config, the versions are the
+copies beside index.html are byte-identical, config.json equals the config (and the version), the versions are the
 imported packages' own; a failure at any point leaves the previous report (or nothing) and no
 temporary folders. A headless Chromium renders the page (skipped where Chromium is absent) and the
 figure's colour appears in the screenshot.
@@ -86,7 +86,8 @@ def test_write_report_contents(tmp_path, figs):
     assert "<td>3.142</td>" in html and "<td>&lt;b&gt;</td><td>x&amp;y</td>" in html
     assert "All good &amp; done." in html
     # the configuration and the versions
-    assert json.loads((out / "config.json").read_text()) == json.loads(json.dumps(cfg, default=str))
+    assert json.loads((out / "config.json").read_text()) == {**json.loads(json.dumps(cfg, default=str)),
+                                                             "bayesense_version": R.__version__}
     assert "&quot;strategy&quot;: &quot;active&quot;" in html
     assert f"<td>torch</td><td>{torch.__version__}</td>" in html
     assert f"<td>numpy</td><td>{np.__version__}</td>" in html
@@ -227,7 +228,8 @@ def test_viscosity_run_report(tmp_path, with_signals):
     assert len(embedded_images(html)) == (2 if with_signals else 1)
     assert "<td>3</td><td>0.8</td><td>-15</td><td>1.45</td><td>0.5477</td>" in html  # step 3 row
     assert "true 1.470" in html
-    assert json.loads((tmp_path / "run" / "config.json").read_text()) == {"viscosity_cst": 30.0, "steps": 3}
+    assert json.loads((tmp_path / "run" / "config.json").read_text()) == {"viscosity_cst": 30.0, "steps": 3,
+                                                                        "bayesense_version": R.__version__}
     assert leftovers(tmp_path) == []
 
 

@@ -53,7 +53,7 @@ def _write_json(path: Path | None, payload: dict) -> None:
 
     atomic_write_text(Path(path), json.dumps({**payload, "bayesense_version": payload.get("bayesense_version", __version__)},
                                              indent=2))
-    console.print(f"wrote {path}")
+    console.print(f"wrote {path}", markup=False, highlight=False)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -111,9 +111,9 @@ def viscosity_train(
     for k, m in res.validation.items():
         table.add_row(k, f"{m['nll']:.4f}", f"{m['rmse']:.5f}", f"{m['seconds']:.1f}", "yes" if k == res.model.kind else "")
     console.print(table)
-    console.print(f"sensor model ({res.model.kind}, U={res.model.params.num_support}) written to {path}")
+    console.print(f"sensor model ({res.model.kind}, U={res.model.params.num_support}) written to {path}", markup=False, highlight=False)
     if out is None and V.default_model_path() != path:
-        console.print(f"(the commands' default model is the shipped one; use this one with --model {path})")
+        console.print(f"(the commands' default model is the shipped one; use this one with --model {path})", markup=False, highlight=False)
 
 
 @viscosity_app.command("export-data")
@@ -132,7 +132,7 @@ def viscosity_export_data(
     check_viscosity_export(out, points, raw)
     with progress_bar("collect", points, True) as adv:
         path = export_viscosity_training_data(out, n_points=points, seed=seed, raw=raw, progress=adv)
-    console.print(f"wrote {'raw' if raw else 'feature'} training data ({points} recordings) to {path}")
+    console.print(f"wrote {'raw' if raw else 'feature'} training data ({points} recordings) to {path}", markup=False, highlight=False)
 
 
 @viscosity_app.command("estimate")
@@ -165,7 +165,7 @@ def viscosity_estimate(
 ):
     """One sequential estimation run: prints a live table (step, action, belief mean ± sd)."""
     from .experiments import viscosity as V
-    from .outputs import check_json_output, check_report_output
+    from .outputs import check_distinct, check_json_output, check_report_output, report_uses
 
     if observations is not None and viscosity is not None:
         raise ConfigError("give either --viscosity (a simulated bottle) or --observations (logged data), not both")
@@ -193,9 +193,10 @@ def viscosity_estimate(
             from .tables import check_frame_rate
 
             check_frame_rate(rate)
-    inputs = [observations, V._resolve(model) if model is not None else None]
+    inputs = [observations, V._resolve(model) if model is not None else V.default_model_path()]
     json_out = check_json_output(json_out, inputs)
     report = check_report_output(report, inputs)
+    check_distinct({"--json": json_out}, {"--report": (report, report_uses)})
     gp = V.load_sensor_model(model, progress_console=err_console)
     title = "logged estimation" if observations is not None else f"{strategy} estimation"
     table = Table(title=title + (f", true viscosity {viscosity:g} cSt" if viscosity else ""))
@@ -236,7 +237,7 @@ def viscosity_estimate(
         p = viscosity_run_report(report, res, config={"viscosity_cst": viscosity, "strategy": strategy,
                                                       "steps": steps, "seed": seed, "model": str(model or "default"),
                                                       "observations": None if observations is None else str(observations)})
-        console.print(f"report: {p}")
+        console.print(f"report: {p}", markup=False, highlight=False)
 
 
 def _cst(theta: float) -> str:
@@ -261,7 +262,7 @@ def viscosity_benchmark(
     from .plots import VISCOSITY_FIGURES
     from .progress import progress_bar
 
-    inputs = [V._resolve(model) if model is not None else None]
+    inputs = [V._resolve(model) if model is not None else V.default_model_path()]
     out = check_results_output(out, "viscosity.json", [f"{n}.png" for n in VISCOSITY_FIGURES], inputs)
     report = check_report_output(report, inputs)
     gp = V.load_sensor_model(model, progress_console=err_console)
@@ -269,11 +270,11 @@ def viscosity_benchmark(
     with progress_bar("viscosity benchmark", cfg.total_work(), True) as adv:
         result = V.run_benchmark(gp, cfg, seed=seed, out_dir=out, progress=adv)
     console.print(V.format_benchmark(result))
-    console.print(f"wrote {Path(out) / 'viscosity.json'} and figures in {out}")
+    console.print(f"wrote {Path(out) / 'viscosity.json'} and figures in {out}", markup=False, highlight=False)
     if report is not None:
         from .report import viscosity_benchmark_report
 
-        console.print(f"report: {viscosity_benchmark_report(report, result, out)}")
+        console.print(f"report: {viscosity_benchmark_report(report, result, out)}", markup=False, highlight=False)
 
 
 # ------------------------------------------------------------------------------------------------

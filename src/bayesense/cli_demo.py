@@ -141,4 +141,6 @@ def demo(
 
     report = check_report_output(report)
     summary = run_demo(seed=seed, viscosity_cst=viscosity, signal=signal, report_dir=report)
-    console.print(f"\nreport: [bold]{summary['report']}[/]  (finished in {summary['seconds']:.0f} s)")
+    from rich.markup import escape
+
+    console.print(f"\nreport: [bold]{escape(str(summary['report']))}[/]  (finished in {summary['seconds']:.0f} s)")

@@ -11,6 +11,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 from rich.table import Table
 
 from .cli import _write_json, console, err_console, seed_option, softrobot_app
@@ -51,7 +52,7 @@ def _load(model: Path | None):
     d = S.default_model_dir()
     if (d / S.MANIFEST).exists():
         return S.load_models(), str(d)
-    err_console.print(f"no soft-robot models yet: training them once into {d} (first use only, a few minutes)")
+    err_console.print(f"no soft-robot models yet: training them once into {d} (first use only, a few minutes)", markup=False, highlight=False)
     with progress_bar("training default soft-robot models", len(S.TRAIN_STAGES), True) as adv:
         models = S.train_models(0, progress=lambda s: adv(1))
     S.save_models(models, d)
@@ -122,7 +123,7 @@ def softrobot_train(
     path = S.save_models(models, target)
     info = models.info
     where = "the rig's validation epoch" if records is None else f"the last {len(records.valid)} rows of {data}"
-    table = Table(title=f"held-out accuracy on {where} (angle labels)")
+    table = Table(title=escape(f"held-out accuracy on {where} (angle labels)"))
     for c in ("model", "kind", "RMSE", "NLL", "fit s"):
         table.add_column(c)
     for name, v in info["gp_validation"].items():
@@ -145,7 +146,7 @@ def softrobot_train(
         console.print("DBN filter settings: not calibrated (calibration runs the simulated rig); the defaults are kept")
     sec = info["seconds"]
     console.print(f"training time: GPs {sec['gps']:.0f} s, CVAEs {sec['cvaes']:.0f} s, total {sec['total']:.0f} s")
-    console.print(f"models written to {path}")
+    console.print(f"models written to {path}", markup=False, highlight=False)
 
 
 @softrobot_app.command("export-data")
@@ -166,7 +167,7 @@ def softrobot_export_data(
     rec, off = D.simulated_log(signal, seed, angle)
     D.write_log(target, rec)
     hidden = f"; hidden offset {off:+g} kPa (not in the file)" if off else ""
-    console.print(f"wrote {out}: {len(rec)} rows at {rec.rate_hz:g} Hz, angle = {angle}{hidden}")
+    console.print(f"wrote {out}: {len(rec)} rows at {rec.rate_hz:g} Hz, angle = {angle}{hidden}", markup=False, highlight=False)
 
 
 @softrobot_app.command("filter")
@@ -198,18 +199,27 @@ def softrobot_filter(
 ):
     """Estimate the bending angle with the chosen methods: on your log (--data) or on the simulated rig."""
     from .experiments import softrobot as S
-    from .outputs import check_json_output, check_output_file, check_report_output, table_with_header
+    from .outputs import (
+        check_distinct,
+        check_json_output,
+        check_output_file,
+        check_report_output,
+        check_table_suffix,
+        report_uses,
+        table_with_header,
+    )
     from .progress import progress_bar
     from .sim.pneunet_data import TEST_OFFSETS, test_signals
 
     methods = _methods(method)
-    inputs = [data, pressure_csv, model]
+    inputs = [data, pressure_csv, model if model is not None else S.default_model_dir()]
     json_out = check_json_output(json_out, inputs)
     report = check_report_output(report, inputs)
     if csv_out is not None and data is not None:
-        csv_out = check_output_file(csv_out, "--csv", table_with_header(
+        csv_out = check_output_file(check_table_suffix(csv_out, "--csv"), "--csv", table_with_header(
             lambda n: n[:1] == ["time_s"] and any(c.endswith("_mean_deg") for c in n)), "a per-step estimates table",
             inputs)
+    check_distinct({"--json": json_out, "--csv": csv_out}, {"--report": (report, report_uses)})
     if data is not None:
         if pressure_csv is not None:
             raise ConfigError("give either --data (your log) or --pressure-csv (a sequence for the simulated rig), not both")
@@ -231,7 +241,7 @@ def softrobot_filter(
     with progress_bar("softrobot filter", len(signals) * len(methods), True) as adv:
         ev = S.evaluate(models, signals, methods, [seed], progress=adv, keep=report is not None)
     payload = S.filter_payload(ev, signals, seed, where)
-    table = Table(title=f"angle estimates (models: {where})")
+    table = Table(title=escape(f"angle estimates (models: {where})"))
     for c in ("method", *[f"{s} nRMSE %" for s in signals], "coverage 95%", "step ms (median)"):
         table.add_column(c, justify="right")
     for m, r in payload["methods"].items():
@@ -246,7 +256,7 @@ def softrobot_filter(
         config = {"mode": "simulated rig", "pressure_csv": None if pressure_csv is None else str(pressure_csv),
                   "signals": payload["signals"], "methods": methods, "seed": seed, "model": where,
                   "dbn_config": models.dbn_config.to_json()}
-        console.print(f"report: {softrobot_filter_report(report, ev, signals, payload, config)}")
+        console.print(f"report: {softrobot_filter_report(report, ev, signals, payload, config)}", markup=False, highlight=False)
 
 
 def _filter_log(data: Path, rate_cols, angle_col, methods, model, json_out, csv_out, report, seed) -> None:
@@ -263,7 +273,7 @@ def _filter_log(data: Path, rate_cols, angle_col, methods, model, json_out, csv_
         res = S.filter_log(models, rec, methods, seed, progress=adv)
     payload = S.log_filter_payload(res, where, cols.to_json())
     scored = rec.camera_deg is not None
-    table = Table(title=f"angle estimates on {data} ({len(rec)} rows, {rec.rate_hz:g} Hz; models: {where})"
+    table = Table(title=escape(f"angle estimates on {data} ({len(rec)} rows, {rec.rate_hz:g} Hz; models: {where})")
                   + ("" if scored else " — no angle column: estimates only"))
     for c in ("method", "nRMSE %", "coverage 95%", "step ms (median)", "final estimate [deg]"):
         table.add_column(c, justify="right")
@@ -276,13 +286,13 @@ def _filter_log(data: Path, rate_cols, angle_col, methods, model, json_out, csv_
     _write_json(json_out, payload)
     if csv_out is not None:
         D.write_columns(csv_out, S.log_filter_columns(res))
-        console.print(f"wrote {csv_out}")
+        console.print(f"wrote {csv_out}", markup=False, highlight=False)
     if report is not None:
         from .report import softrobot_log_report
 
         config = {"mode": "log", "data": str(data), "rate_hz": rate, "columns": cols.to_json(), "methods": methods,
                   "seed": seed, "model": where, "dbn_config": models.dbn_config.to_json()}
-        console.print(f"report: {softrobot_log_report(report, res, payload, config)}")
+        console.print(f"report: {softrobot_log_report(report, res, payload, config)}", markup=False, highlight=False)
 
 
 @softrobot_app.command("benchmark")
@@ -301,17 +311,18 @@ def softrobot_benchmark(
     from .outputs import check_report_output, check_results_output
     from .progress import progress_bar
 
+    inputs = [model if model is not None else S.default_model_dir()]
     out = check_results_output(out, "softrobot.json", ["fig8_data.png", "fig10_estimates.png", "fig12_particles.png"],
-                               [model])
-    report = check_report_output(report, [model])
+                               inputs)
+    report = check_report_output(report, inputs)
     cfg = S.BenchmarkConfig.quick() if quick else S.BenchmarkConfig(seeds=seeds)
     models, where = _load(model)
     with progress_bar("softrobot benchmark", (cfg.seeds * 3 + cfg.robustness_runs) * len(S.METHODS), True) as adv:
         result = S.run_benchmark(models, cfg, seed=seed, out_dir=out, progress=adv)
     console.print(S.format_table(result), highlight=False)
-    console.print(f"models: {where}")
-    console.print(f"wrote {Path(out) / 'softrobot.json'} and figures in {out} ({result['seconds']:.0f} s)")
+    console.print(f"models: {where}", markup=False, highlight=False)
+    console.print(f"wrote {Path(out) / 'softrobot.json'} and figures in {out} ({result['seconds']:.0f} s)", markup=False, highlight=False)
     if report is not None:
         from .report import softrobot_benchmark_report
 
-        console.print(f"report: {softrobot_benchmark_report(report, result, out, {'model': where, 'seed': seed})}")
+        console.print(f"report: {softrobot_benchmark_report(report, result, out, {'model': where, 'seed': seed})}", markup=False, highlight=False)

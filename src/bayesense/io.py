@@ -34,6 +34,12 @@ def atomic_file(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
     """
     path = Path(path)
     if path.is_symlink():
+        try:
+            os.path.realpath(path, strict=True)
+        except FileNotFoundError:
+            pass  # a dangling link: its target is created
+        except OSError as exc:
+            raise OutputPathError(f"{path} is a symbolic link that cannot be followed ({exc.strerror})") from None
         path = Path(os.path.realpath(path))
     mode = 0o644  # mkstemp creates 0600; results and models are meant to be shared
     if path.exists():

@@ -4,15 +4,19 @@ The rules every command that writes follows (the CLI calls these checks first, s
 path fails in a second rather than after a long run):
 
 * **A file** (``--json``, ``--csv``, a data export, a model file) may be new, or an existing regular
-  file that bayesense wrote, recognized by its content (a JSON result holding ``bayesense_version``,
-  a model bundle with bayesense's header, a table with the same header, an empty file). A folder,
-  a device or pipe, another program's file, or a file that is also an input of the command is
-  refused. A symbolic link is written through: its target is replaced and the link kept. An
-  existing file keeps its permissions (:func:`bayesense.io.atomic_file`).
+  file that bayesense wrote, recognized by its content (a JSON result holding ``bayesense_version``
+  or the schema of an earlier version's result, a model bundle with bayesense's header, a table
+  with the header bayesense writes, an empty file). A folder, a device or pipe, another program's
+  file, a file of the command's inputs (or inside an input folder), or a link loop is refused. A
+  symbolic link is written through: its target is replaced and the link kept. An existing file
+  keeps its permissions (:func:`bayesense.io.atomic_file`).
 * **A folder** (``--out``, ``--report``) may be new or exist; a file in it that the command would
-  write under the same name must be one bayesense wrote, and nothing else in it is touched.
+  write under the same name must be one bayesense wrote, and nothing else in it is touched. Files
+  go in through :func:`install` (links written through, modes kept, same file system).
+* **Outputs of one command** must not be each other, nor a file inside another output folder
+  under a name that folder's writer uses (:func:`check_distinct`).
 * A probe file is written and removed in the folder (or its nearest existing parent) during the
-  check; nothing is created until the command writes.
+  check; nothing is created until the command writes. A dangling link on the way is refused.
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ from __future__ import annotations
 import json
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import Callable, Iterable
 from pathlib import Path
@@ -28,10 +33,19 @@ from .errors import OutputPathError
 
 Predicate = Callable[[Path], bool]
 
+# the top-level keys of the JSON results written before they recorded ``bayesense_version``
+_LEGACY_RESULT_KEYS = (
+    {"strategy", "true_log10_cst", "prior", "seed", "steps"},  # viscosity estimate
+    {"strategies", "steps_to_match", "landscape", "config"},  # viscosity benchmark
+    {"experiment", "methods", "paper", "checks", "config"},  # softrobot benchmark
+    {"experiment", "methods", "seed", "model", "signals"},  # softrobot filter (simulated rig)
+    {"experiment", "mode", "seed", "model", "data", "time_s", "methods"},  # softrobot filter --data
+)
+
 
 def is_bayesense_json(path: Path) -> bool:
-    """An empty file, or a JSON object holding ``bayesense_version`` (every JSON result bayesense
-    writes) or naming one of its experiments (benchmark results written before the version was)."""
+    """An empty file, or a JSON result of bayesense: an object holding ``bayesense_version`` (every
+    result written now), or with all the top-level keys of a result of an earlier version."""
     try:
         if path.stat().st_size == 0:
             return True
@@ -39,7 +53,9 @@ def is_bayesense_json(path: Path) -> bool:
             d = json.load(f)
     except (OSError, ValueError):
         return False
-    return isinstance(d, dict) and ("bayesense_version" in d or d.get("experiment") in ("viscosity", "softrobot"))
+    if not isinstance(d, dict):
+        return False
+    return "bayesense_version" in d or any(keys <= d.keys() for keys in _LEGACY_RESULT_KEYS)
 
 
 def is_bayesense_model(path: Path) -> bool:
@@ -57,8 +73,12 @@ def is_bayesense_model(path: Path) -> bool:
         return False
 
 
+REPORT_MARK = '<meta name="generator" content="bayesense">'  # reports before it: their "Generated … by bayesense" line
+PNG_MARK = b"bayesense"  # in the tEXt "Software" chunk of every figure bayesense saves (plots._save)
+
+
 def is_bayesense_report(path: Path) -> bool:
-    """An ``index.html`` that bayesense wrote (its generator line)."""
+    """An ``index.html`` that bayesense wrote (its generator tag or line)."""
     try:
         with open(path, encoding="utf-8", errors="replace") as f:
             head = f.read(4096)
@@ -67,7 +87,14 @@ def is_bayesense_report(path: Path) -> bool:
     return REPORT_MARK in head or re.search(r"<p>Generated [0-9T:-]+ by bayesense [^<]*\.</p>", head) is not None
 
 
-REPORT_MARK = '<meta name="generator" content="bayesense">'  # reports before it: their "Generated … by bayesense" line
+def is_bayesense_png(path: Path) -> bool:
+    """A PNG whose metadata names bayesense as its software (figures saved by :mod:`bayesense.plots`)."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4096)
+    except OSError:
+        return False
+    return head.startswith(b"\x89PNG") and b"Software\x00" + PNG_MARK in head
 
 
 def table_with_header(header_ok: Callable[[list[str]], bool]) -> Predicate:
@@ -93,14 +120,63 @@ def table_with_header(header_ok: Callable[[list[str]], bool]) -> Predicate:
     return pred
 
 
-def _same(a: Path, b) -> bool:
+def check_table_suffix(path, option: str) -> Path:
+    """A table output must end in .csv or .parquet; Parquet needs pyarrow (checked now, not after the work)."""
+    from .errors import ConfigError
+
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix not in (".csv", ".txt", ".parquet", ".pq"):
+        raise ConfigError(f"{option} {path}: write a .csv or a .parquet file (got {path.suffix or 'no extension'!r})")
+    if suffix in (".parquet", ".pq"):
+        try:
+            import pyarrow.parquet  # noqa: F401
+        except ImportError:
+            raise ConfigError(f"{option} {path}: writing Parquet needs pyarrow (pip install 'bayesense[data]'); "
+                              "or write a .csv") from None
+    return path
+
+
+def _inside(path: Path, folder: Path) -> bool:
     try:
-        return b is not None and Path(b).exists() and os.path.samefile(a, b)
-    except OSError:
+        Path(os.path.realpath(path)).relative_to(os.path.realpath(folder))
+        return True
+    except ValueError:
         return False
 
 
-def _probe(folder: Path, option: str, shown: Path) -> None:
+def _is_input(path: Path, inputs: Iterable) -> object | None:
+    """The input that ``path`` is, or lies inside (an input folder), if any."""
+    for i in inputs:
+        if i is None:
+            continue
+        i = Path(i)
+        try:
+            if i.exists() and os.path.samefile(path, i):
+                return i
+        except OSError:
+            pass
+        if i.is_dir() and _inside(path, i):
+            return i
+    return None
+
+
+def _no_dangling_links(path: Path, option: str, shown) -> None:
+    """Refuse a link loop or a dangling link among ``path``'s folders (which could not be made)."""
+    p = Path(os.path.abspath(path))
+    for q in [p, *p.parents]:
+        if q.is_symlink():
+            try:
+                os.path.realpath(q, strict=True)
+            except OSError as exc:
+                if q == p and not isinstance(exc, FileNotFoundError):
+                    raise OutputPathError(f"{option} {shown}: is a symbolic link loop") from None
+                if q != p:
+                    raise OutputPathError(f"{option} {shown}: {q} is a symbolic link to "
+                                          f"{os.readlink(q)}, which does not exist") from None
+
+
+def _probe(folder: Path, option: str, shown) -> None:
     """Write and remove a probe file in ``folder``'s nearest existing ancestor (``folder`` itself if it
     exists), or raise; nothing is created (the command creates the folder when it writes)."""
     base = Path(os.path.abspath(folder))
@@ -124,20 +200,22 @@ def check_output_file(path, option: str, ours: Predicate, what: str, inputs: Ite
         path: the path given. option: its option name, for messages (``--json``).
         ours: tells an existing file bayesense wrote (it may then be replaced).
         what: what bayesense writes there, for messages ("a JSON result").
-        inputs: the command's input paths (never overwritten).
+        inputs: the command's input paths, files or folders (never written into).
     """
     shown = Path(path)
     if str(path).strip() == "":
         raise OutputPathError(f"{option} needs a file path, got an empty one")
+    _no_dangling_links(shown, option, shown)
     target = Path(os.path.realpath(shown)) if shown.is_symlink() else shown
+    hit = _is_input(target, inputs)
+    if hit is not None:
+        raise OutputPathError(f"{option} {shown}: is {'inside ' if Path(hit).is_dir() else ''}an input of this "
+                              f"command ({hit}); give another path")
     if target.exists():
         if target.is_dir():
             raise OutputPathError(f"{option} {shown}: is a folder; give a file path for {what}")
         if not target.is_file():
             raise OutputPathError(f"{option} {shown}: is not a regular file (a device or pipe); give a file path")
-        for i in inputs:
-            if _same(target, i):
-                raise OutputPathError(f"{option} {shown}: is also an input of this command ({i}); give another path")
         if not ours(target):
             raise OutputPathError(f"{option} {shown}: exists and is not {what} written by bayesense; refusing to "
                                   "overwrite it (remove it or give another path)")
@@ -153,6 +231,7 @@ def check_output_dir(path, option: str, files: dict[str, Predicate] | None = Non
     folder = Path(path)
     if str(path).strip() == "":
         raise OutputPathError(f"{option} needs a folder path, got an empty one")
+    _no_dangling_links(folder / "x", option, folder)
     if folder.exists() and not folder.is_dir():
         raise OutputPathError(f"{option} {folder}: is a file, not a folder; give a folder path")
     inputs = list(inputs)
@@ -160,16 +239,48 @@ def check_output_dir(path, option: str, files: dict[str, Predicate] | None = Non
         f = folder / name
         if not (f.exists() or f.is_symlink()):
             continue
-        for i in inputs:
-            if _same(f, i):
-                raise OutputPathError(f"{option} {folder}: would overwrite {name}, an input of this command; "
-                                      "give another folder")
+        if _is_input(f, inputs) is not None:
+            raise OutputPathError(f"{option} {folder}: would overwrite {name}, an input of this command; "
+                                  "give another folder")
         if not f.is_file() or not ours(f):
             raise OutputPathError(f"{option} {folder}: holds a {name} that bayesense did not write; refusing to "
                                   "overwrite it (move it or give another folder)")
     if probe:
         _probe(folder, option, folder)
     return folder
+
+
+def check_distinct(files: dict[str, object], folders: dict[str, tuple[object, Callable[[str], bool]]]) -> None:
+    """The outputs of one command must not collide: no two of ``files`` (option → path) the same,
+    none of them a folder of ``folders`` (option → (path, the names its writer uses)) or inside one
+    under a name that folder's writer uses."""
+    given = {o: Path(p) for o, p in files.items() if p is not None}
+    dirs = {o: (Path(p), uses) for o, (p, uses) in folders.items() if p is not None}
+    seen: dict[str, str] = {}
+    for o, p in given.items():
+        key = os.path.realpath(p)
+        if key in seen:
+            raise OutputPathError(f"{o} and {seen[key]} name the same file ({p}); give two paths")
+        seen[key] = o
+        for od, (d, uses) in dirs.items():
+            if os.path.realpath(d) == key:
+                raise OutputPathError(f"{o} and {od} name the same path ({p}); give a file and a folder")
+            if os.path.realpath(p.parent) == os.path.realpath(d) and uses(p.name):
+                raise OutputPathError(f"{o} {p}: {od} {d} writes a file of that name; give another path")
+
+
+def install(staged: Path, dest: Path) -> None:
+    """Put the finished file ``staged`` at ``dest``: renamed when ``dest`` is new (same file system:
+    ``staged`` was made beside it), else written through :func:`bayesense.io.atomic_file` (a link's
+    target replaced, the mode kept)."""
+    from .io import atomic_file
+
+    if not (dest.exists() or dest.is_symlink()):
+        os.replace(staged, dest)
+        return
+    with atomic_file(dest, suffix=dest.suffix) as tmp:
+        shutil.copyfile(staged, tmp)
+    staged.unlink(missing_ok=True)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -191,14 +302,19 @@ def check_report_output(path, inputs: Iterable = (), option: str = "--report") -
     return check_output_dir(path, option, report_files_ok(path), inputs)
 
 
+def report_uses(name: str) -> bool:
+    """The names a report writes: its index, its config and figures."""
+    return name in ("index.html", "config.json") or name.lower().endswith(".png")
+
+
 def check_results_output(path, result_json: str, figures: Iterable[str], inputs: Iterable = (),
                          option: str = "--out") -> Path:
-    """A benchmark's folder: ``result_json`` (bayesense's, if present) and its figures, which are
-    taken for bayesense's when the result file beside them is."""
+    """A benchmark's folder: ``result_json`` (bayesense's, if present) and its figures (bayesense's
+    by their metadata, or, for figures saved before it, beside bayesense's result file)."""
     folder = Path(path)
 
     def fig_ok(f: Path) -> bool:
         j = f.parent / result_json
-        return j.is_file() and is_bayesense_json(j) and j.stat().st_size > 0
+        return is_bayesense_png(f) or (j.is_file() and j.stat().st_size > 0 and is_bayesense_json(j))
 
     return check_output_dir(folder, option, {result_json: is_bayesense_json, **{n: fig_ok for n in figures}}, inputs)

@@ -20,10 +20,17 @@ def _plt():
 
 
 def _save(fig, path: Path) -> str:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".tmp-{path.name}")
-    fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png")
-    tmp.replace(path)
+    """Save ``fig`` as PNG at ``path`` atomically (:func:`bayesense.io.atomic_file`: a link written
+    through, the mode of an existing file kept); its metadata names bayesense as the software, which
+    is how an output folder tells its figures from another program's (:mod:`bayesense.outputs`)."""
+    import matplotlib
+
+    from . import __version__
+    from .io import atomic_file
+
+    with atomic_file(path, suffix=".png") as tmp:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight", format="png",
+                    metadata={"Software": f"bayesense {__version__} (matplotlib {matplotlib.__version__})"})
     _plt().close(fig)
     return path.name
 

@@ -13,6 +13,7 @@ import html
 import json
 import os
 import platform
+import re
 import shutil
 import tempfile
 from dataclasses import dataclass, field
@@ -75,42 +76,54 @@ def report_files_ok(out_dir) -> dict:
     """The files a report writes under fixed names, each with the test that an existing one is
     bayesense's (:func:`bayesense.outputs.check_output_dir`); figures are named per report and
     never replace another program's file (:func:`write_report`)."""
-    from .outputs import is_bayesense_report
+    from .outputs import is_bayesense_json, is_bayesense_report
 
-    out_dir = Path(out_dir)
     return {"index.html": is_bayesense_report,
-            "config.json": lambda f: is_bayesense_report(f.parent / "index.html")}
+            "config.json": lambda f: is_bayesense_json(f) or is_bayesense_report(f.parent / "index.html")}
 
 
-def _previous_figures(out_dir: Path) -> set[str]:
-    """The figure files the report already in ``out_dir`` (bayesense's) listed, if any."""
-    import re
+_FIGURE = re.compile(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"><figcaption>.*? \(file: ([^()<>]+)\)</figcaption>')
 
+
+def _previous_figures(out_dir: Path) -> dict[str, bytes]:
+    """The figure files of the bayesense report already in ``out_dir``: plain names whose file holds
+    exactly the image the report embeds (so a file the user put there under such a name is not one)."""
     from .outputs import is_bayesense_report
 
     idx = out_dir / "index.html"
     if not (idx.is_file() and is_bayesense_report(idx)):
-        return set()
-    text = idx.read_text(encoding="utf-8", errors="replace")
-    return {html.unescape(m) for m in re.findall(r"\(file: ([^)<]+)\)</figcaption>", text)}
+        return {}
+    out = {}
+    for b64, name in _FIGURE.findall(idx.read_text(encoding="utf-8", errors="replace")):
+        name = html.unescape(name)
+        f = out_dir / name
+        if "/" in name or "\\" in name or name in (".", "..") or f.is_symlink() or not f.is_file():
+            continue
+        data = base64.b64decode(b64)
+        if f.stat().st_size == len(data) and f.read_bytes() == data:
+            out[name] = data
+    return out
 
 
 def write_report(out_dir, title: str, sections: list[Section], config: dict, summary: str = "") -> Path:
     """Write ``out_dir/index.html`` plus the figures beside it; returns the index path.
 
     Into a new folder, or one holding an earlier bayesense report: the new files replace the old
-    ones of the same names and the old report's figures that the new one does not have are removed;
-    nothing else in the folder is touched (a figure whose name another program's file holds is
-    written under another name). Everything is first written into a temporary folder, so a
-    failure there leaves ``out_dir`` as it was.
+    ones of the same names, and the old report's figures that the new one lacks are removed (only
+    files holding exactly an image the old report embeds); nothing else in the folder is touched
+    (a figure whose name another program's file holds is written under another name). Everything
+    is first written into a temporary folder on the same file system, so a failure there leaves
+    ``out_dir`` as it was; the index goes in last.
     """
-    from .outputs import check_output_dir
+    from .outputs import check_output_dir, install
 
     out_dir = check_output_dir(out_dir, "report folder", report_files_ok(out_dir), probe=False)
     old_figs = _previous_figures(out_dir)
+    exists = out_dir.is_dir()
     parent = out_dir.parent if str(out_dir.parent) else Path(".")
-    parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(dir=parent, prefix=f".tmp-{out_dir.name}-"))
+    if not exists:
+        parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(dir=out_dir if exists else parent, prefix=f".tmp-{out_dir.name}-"))
     os.chmod(stage, 0o755)  # mkdtemp creates 0700; a report is meant to be opened by others
     try:
         parts = [f"<h1>{html.escape(title)}</h1>",
@@ -128,18 +141,22 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
                 img = Path(img)
                 if not img.exists():
                     continue
+                data = img.read_bytes()
                 name, k = img.name, 2
 
-                def taken(n):  # by another figure of this report, or by a file that is not ours
+                def taken(n, data=data):  # by another figure of this report, or a file not ours to replace
                     f = out_dir / n
-                    return n in copied or n in ("index.html", "config.json") or (
-                        (f.exists() or f.is_symlink()) and n not in old_figs)
+                    if n in copied or n in ("index.html", "config.json"):
+                        return True
+                    if not (f.exists() or f.is_symlink()) or n in old_figs:
+                        return False
+                    return not (f.is_file() and f.stat().st_size == len(data) and f.read_bytes() == data)
 
                 while taken(name):
                     name, k = f"{img.stem}-{k}{img.suffix}", k + 1
                 copied.add(name)
                 shutil.copy2(img, stage / name)
-                b64 = base64.b64encode(img.read_bytes()).decode("ascii")
+                b64 = base64.b64encode(data).decode("ascii")
                 parts.append(f'<figure><img alt="{html.escape(cap)}" src="data:image/png;base64,{b64}">'
                              f"<figcaption>{html.escape(cap)} (file: {html.escape(name)})</figcaption></figure>")
         parts.append("<h2>Configuration</h2><pre>" + html.escape(json.dumps(config, indent=2, default=str)) + "</pre>")
@@ -148,15 +165,16 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
                f"{REPORT_MARK}<title>{html.escape(title)}</title><style>{CSS}</style></head><body>"
                + "\n".join(parts) + "</body></html>")
         (stage / "index.html").write_text(doc, encoding="utf-8")
-        (stage / "config.json").write_text(json.dumps(config, indent=2, default=str), encoding="utf-8")
+        (stage / "config.json").write_text(json.dumps({**config, "bayesense_version": __version__}, indent=2,
+                                                      default=str), encoding="utf-8")
         for f in stage.iterdir():
             os.chmod(f, 0o644)
-        if not out_dir.exists():
+        if not exists:
             stage.rename(out_dir)
         else:  # figures and config first, the index last: a folder is a report with its index
             for name in sorted(copied) + ["config.json", "index.html"]:
-                os.replace(stage / name, out_dir / name)
-            for name in old_figs - copied:
+                install(stage / name, out_dir / name)
+            for name in set(old_figs) - copied:
                 (out_dir / name).unlink(missing_ok=True)
     finally:
         if stage.exists():

@@ -577,13 +577,12 @@ def check_viscosity_export(out, n_points, raw: bool = False) -> Path:
     viscosity training header), never another file (:mod:`bayesense.outputs`).
     """
     from .experiments.viscosity import check_points
-    from .outputs import check_output_file, table_with_header
+    from .outputs import check_output_file, check_table_suffix, table_with_header
 
     out = Path(out)
     if out.is_dir():
         raise ConfigError(f"--out {out} is a folder; give a file name ending in .csv or .parquet")
-    if out.suffix.lower() not in (".csv", ".txt", ".parquet", ".pq"):
-        raise ConfigError(f"--out must end in .csv or .parquet, got {out}")
+    check_table_suffix(out, "--out")
     check_points(n_points)
     return check_output_file(out, "--out", table_with_header(_is_viscosity_training_header),
                              "a training-data export")

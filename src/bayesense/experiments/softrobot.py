@@ -534,21 +534,25 @@ def check_models_output(out_dir, inputs=(), option: str = "--out") -> Path:
 def save_models(models: SoftRobotModels, out_dir) -> Path:
     """Write every model into ``out_dir`` (safetensors + JSON, never pickle) and a manifest ``models.json``.
 
-    Atomic as far as the file system allows: everything is written into a temporary folder beside
-    ``out_dir`` first, so a failure leaves ``out_dir`` as it was (or absent). A new folder is then
-    renamed into place; into an existing one (other files in it are kept) the old manifest is
-    removed, the model files are renamed over the old ones, and the new manifest comes last — a
-    folder is a model folder only with its manifest, whose checksums :func:`load_models` verifies.
+    Atomic as far as the file system allows: everything is written into a temporary folder first
+    (inside ``out_dir`` when it exists, so on its file system; else beside it), so a failure leaves
+    ``out_dir`` as it was (or absent). A new folder is then renamed into place; into an existing
+    one (other files in it are kept) the model files go in one by one (links written through,
+    modes kept: :func:`bayesense.outputs.install`) and the new manifest last. A folder is a model
+    folder with its manifest, whose checksums :func:`load_models` verifies, so a failure between
+    the two leaves a folder that loading refuses as corrupt rather than a mix of two model sets.
     """
     import shutil
     import tempfile
 
-    out = Path(out_dir)
-    if out.exists() and not out.is_dir():
-        raise ModelFileError(f"{out} exists and is not a folder")
+    from ..outputs import install
+
+    out = check_models_output(out_dir, option="model folder")
+    exists = out.is_dir()
     parent = out.parent if str(out.parent) else Path(".")
-    parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(dir=parent, prefix=f".tmp-{out.name}-"))
+    if not exists:
+        parent.mkdir(parents=True, exist_ok=True)
+    stage = Path(tempfile.mkdtemp(dir=out if exists else parent, prefix=f".tmp-{out.name}-"))
     try:
         os.chmod(stage, 0o755)  # mkdtemp creates 0700; model folders are meant to be shared
         save(models.actuator_gp, stage / _FILES["actuator_gp"])
@@ -565,13 +569,11 @@ def save_models(models: SoftRobotModels, out_dir) -> Path:
         (stage / MANIFEST).write_text(json.dumps(manifest, indent=2, default=float), encoding="utf-8")
         for f in stage.iterdir():
             os.chmod(f, 0o644)
-        if not out.exists():
+        if not exists:
             stage.rename(out)
         else:
-            (out / MANIFEST).unlink(missing_ok=True)
-            for name in _FILES.values():
-                os.replace(stage / name, out / name)
-            os.replace(stage / MANIFEST, out / MANIFEST)
+            for name in [*_FILES.values(), MANIFEST]:
+                install(stage / name, out / name)
     finally:
         if stage.exists():
             shutil.rmtree(stage, ignore_errors=True)

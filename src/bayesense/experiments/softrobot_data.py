@@ -275,11 +275,9 @@ def check_pressure_range(record: Record, lo: float, hi: float, column: str = "pr
 def check_log_output(path, option: str = "--out") -> Path:
     """Validate where :func:`write_log` will write (before simulating): .csv or .parquet, new or an
     earlier log export (a time, pressure and sensor header), never another file."""
-    from ..outputs import check_output_file, table_with_header
+    from ..outputs import check_output_file, check_table_suffix, table_with_header
 
-    path = Path(path)
-    if path.suffix.lower() not in (".csv", ".txt", ".parquet", ".pq"):
-        raise ConfigError(f"{path}: write a .csv or a .parquet file (got {path.suffix or 'no extension'!r})")
+    path = check_table_suffix(path, option)
     d = LogColumns()
     heads = ([d.time, d.pressure, d.sensor], [d.time, d.pressure, d.sensor, d.angle])
     return check_output_file(path, option, table_with_header(lambda n: n in heads), "a log export")
