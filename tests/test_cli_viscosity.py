@@ -565,3 +565,7 @@ def test_outputs_of_one_estimate_must_not_collide(capsys, model_dir, tmp_path):
                            str(model_dir), "--json", str(json_out), "--report", str(rep))
         assert_one_error_line(rc, err, needle)
         assert "step" not in out and not rep.exists()
+
+
+def test_the_help_states_the_librarys_step_limit():
+    assert cli.MAX_STEPS_HELP == V.MAX_STEPS
