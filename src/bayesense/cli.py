@@ -164,6 +164,7 @@ def viscosity_estimate(
                                "a 'sample' column per step and texel columns); default 30. With --observations only."),
 ):
     """One sequential estimation run: prints a live table (step, action, belief mean ± sd)."""
+    from .active.optimize import check_time_cap
     from .experiments import viscosity as V
     from .outputs import check_distinct, check_json_output, check_report_output, report_uses
 
@@ -181,7 +182,8 @@ def viscosity_estimate(
         V.check_run_options(viscosity, strategy, steps, (prior_mean, prior_var))
         if time_cap_ms is not None and strategy != "active":
             raise ConfigError(f"--time-cap-ms caps the active strategy's search; the {strategy} strategy has none")
-        time_cap_s = V.check_time_cap(500.0 if time_cap_ms is None else time_cap_ms, "ms") / 1e3
+        time_cap_s = check_time_cap(500.0 if time_cap_ms is None else time_cap_ms, "--time-cap-ms", "ms",
+                                    positive=True) / 1e3
     else:
         given = [n for n, v in (("--strategy", strategy), ("--steps", steps), ("--seed", seed),
                                 ("--time-cap-ms", time_cap_ms)) if v is not None]

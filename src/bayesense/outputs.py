@@ -299,7 +299,7 @@ def check_report_output(path, inputs: Iterable = (), option: str = "--report") -
         return None
     from .report import report_files_ok
 
-    return check_output_dir(path, option, report_files_ok(path), inputs)
+    return check_output_dir(path, option, report_files_ok(), inputs)
 
 
 def report_uses(name: str) -> bool:

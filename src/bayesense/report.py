@@ -72,7 +72,7 @@ figcaption{font-size:0.9em;color:#555}pre{background:#f7f7f7;padding:0.6em;overf
 """
 
 
-def report_files_ok(out_dir) -> dict:
+def report_files_ok() -> dict:
     """The files a report writes under fixed names, each with the test that an existing one is
     bayesense's (:func:`bayesense.outputs.check_output_dir`); figures are named per report and
     never replace another program's file (:func:`write_report`)."""
@@ -117,7 +117,7 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
     """
     from .outputs import check_output_dir, install
 
-    out_dir = check_output_dir(out_dir, "report folder", report_files_ok(out_dir), probe=False)
+    out_dir = check_output_dir(out_dir, "report folder", report_files_ok(), probe=False)
     old_figs = _previous_figures(out_dir)
     exists = out_dir.is_dir()
     parent = out_dir.parent if str(out_dir.parent) else Path(".")

@@ -148,6 +148,20 @@ class OptimizeResult:
     start_value: float
 
 
+def check_time_cap(value, name: str = "time_cap_s", unit: str = "seconds", positive: bool = False) -> float:
+    """A search's wall-clock cap: a number ≥ 0 (> 0 with ``positive``; ``math.inf``: no cap)."""
+    from ..errors import ConfigError
+
+    try:
+        v = float(value)
+    except (TypeError, ValueError):
+        v = math.nan
+    if math.isnan(v) or v < 0 or (positive and v == 0):
+        raise ConfigError(f"{name} must be a number of {unit} {'>' if positive else '>='} 0 (inf: no cap), "
+                          f"got {value!r}")
+    return v
+
+
 SCORE_PARTS = 4
 
 
@@ -242,10 +256,7 @@ def optimize_action(
             informative action often lies within 0.01 Hz of one of them, where the grasp offset is
             already known, on a peak narrower than the scoring grid's spacing.
     """
-    if math.isnan(time_cap_s) or time_cap_s < 0:
-        from ..errors import ConfigError
-
-        raise ConfigError(f"time_cap_s must be a number of seconds >= 0 (inf: no cap), got {time_cap_s}")
+    check_time_cap(time_cap_s)
     t0 = time.perf_counter()
     deadline = t0 + time_cap_s
     grid_shape = (grid_points,) * box.dim if isinstance(grid_points, int) else tuple(grid_points)

@@ -22,7 +22,7 @@ from ..errors import ConfigError
 from ..gaussian import Gaussian
 from .box import ActionBox
 from .mi import InformationObjective
-from .optimize import OptimizeResult, optimize_action, scoring_grid_for
+from .optimize import OptimizeResult, check_time_cap, optimize_action, scoring_grid_for
 
 
 @dataclass(frozen=True)
@@ -127,12 +127,7 @@ class ActiveStrategy(Strategy):
     name: str = field(default="active", init=False)
 
     def __post_init__(self):
-        try:
-            cap = float(self.time_cap_s)
-        except (TypeError, ValueError):
-            cap = math.nan
-        if math.isnan(cap) or cap < 0:
-            raise ConfigError(f"time_cap_s must be a number of seconds >= 0 (inf: no cap), got {self.time_cap_s!r}")
+        check_time_cap(self.time_cap_s)  # here, not only in the search: _select passes what is left of it
 
     def search(self, objective, generator: torch.Generator | None, time_cap_s: float | None = None) -> OptimizeResult:
         """Maximize ``objective`` as this strategy does: the model's scoring grid (aligned with the

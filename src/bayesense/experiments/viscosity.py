@@ -340,7 +340,7 @@ def packaged_model_path() -> Path:
 def default_model_path() -> Path:
     """The shipped model if present, else the user cache (trained on first use)."""
     p = packaged_model_path()
-    return p if p.exists() else _cache_dir() / "viscosity" / "model.safetensors"
+    return p if p.exists() else _cache_model_path()
 
 
 def _resolve(path) -> Path:
@@ -352,17 +352,21 @@ def _resolve(path) -> Path:
     return p / "model.safetensors"
 
 
+def _cache_model_path() -> Path:
+    return _cache_dir() / "viscosity" / "model.safetensors"
+
+
 def check_model_output(out=None, inputs=()) -> Path:
     """Validate where :func:`save_sensor_model` will write (before training): returns the file path."""
     from ..outputs import check_output_file, is_bayesense_model
 
-    path = _resolve(out) if out is not None else _cache_dir() / "viscosity" / "model.safetensors"
+    path = _resolve(out) if out is not None else _cache_model_path()
     return check_output_file(path, "--out", is_bayesense_model, "a model file", inputs)
 
 
 def save_sensor_model(gp: GP, out=None) -> Path:
     """Save to ``out`` (a folder or a file path); default: the user cache."""
-    path = _resolve(out) if out is not None else _cache_dir() / "viscosity" / "model.safetensors"
+    path = _resolve(out) if out is not None else _cache_model_path()
     save(gp, path)
     return path
 
@@ -522,17 +526,6 @@ def check_kind(kind: str) -> str:
     if kind not in ("auto", "fitc", "vfe"):
         raise ConfigError(f"kind must be 'auto', 'fitc' or 'vfe'; got {kind!r}")
     return kind
-
-
-def check_time_cap(value, unit: str = "s") -> float:
-    """An action-search time cap: a number > 0 (``math.inf``: none)."""
-    try:
-        v = float(value)
-    except (TypeError, ValueError) as exc:
-        raise ConfigError(f"the time cap must be a number of {unit} > 0, got {value!r}") from exc
-    if math.isnan(v) or v <= 0:
-        raise ConfigError(f"the time cap must be a number of {unit} > 0, got {value!r}")
-    return v
 
 
 def _check_model(gp: GP) -> None:
