@@ -150,6 +150,10 @@ def test_benchmark_quick_with_the_shipped_models(tmp_path, capsys):
     res = json.loads((out / "softrobot.json").read_text())
     printed = capsys.readouterr().out
     assert "Table I" in printed and str(S.packaged_model_dir()) in printed.replace("\n", "")
+    # the quick size's checks are labelled as indicative (one seed, 16 s): not the acceptance checks
+    assert "checks (quick size" in printed.replace("\n", " ")
+    full = S.format_table(dict(res, config=dict(res["config"], quick=False)))
+    assert "checks: " in full and "quick size" not in full
     # the DBN filters beat the open-loop forward model and PolyFit on every test even at this size
     for d in ("gpr-ekf", "vai-pf"):
         for b in ("polyfit", "gpr-dbn"):

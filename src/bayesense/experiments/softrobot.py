@@ -1275,7 +1275,10 @@ def format_table(result: dict) -> str:
             lines.append(f"  {m:<9}{r['nrmse_pct_mean']:6.2f} ({r['nrmse_pct_max']:5.2f}){c}")
     checks = result.get("checks") or {}
     if checks:
-        lines.append("checks: " + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in checks.items()))
+        quick = bool((result.get("config") or {}).get("quick"))
+        head = ("checks (quick size, one seed on 16 s of each signal: indicative only; the acceptance checks "
+                "are the full benchmark's): " if quick else "checks: ")
+        lines.append(head + ", ".join(f"{k}={'yes' if v else 'NO'}" for k, v in checks.items()))
     return "\n".join(lines)
 
 
