@@ -569,3 +569,21 @@ def test_outputs_of_one_estimate_must_not_collide(capsys, model_dir, tmp_path):
 
 def test_the_help_states_the_librarys_step_limit():
     assert cli.MAX_STEPS_HELP == V.MAX_STEPS
+
+
+def test_version_flag_and_python_m(capsys):
+    import platform
+
+    import torch
+
+    import bayesense
+
+    assert cli.main(["--version"]) == 0
+    want = f"bayesense {bayesense.__version__} (torch {torch.__version__}, Python {platform.python_version()})"
+    assert capsys.readouterr().out.strip() == want
+    # `python -m bayesense` is the same command line (exit codes included)
+    r = subprocess.run([sys.executable, "-m", "bayesense", "--version"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0 and r.stdout.strip() == want
+    r = subprocess.run([sys.executable, "-m", "bayesense", "viscosity", "estimate", "--viscosity", "-1"],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and "error:" in r.stderr and "Traceback" not in r.stderr

@@ -26,6 +26,26 @@ app = typer.Typer(
 )
 viscosity_app = typer.Typer(no_args_is_help=True, help="Active viscosity estimation (paper 000): shaking a bottle, tactile sensing.")
 softrobot_app = typer.Typer(no_args_is_help=True, help="Soft-robot state estimation (paper 001): PneuNet actuator with a hysteretic eGaIn sensor.")
+
+
+def _print_version(value: bool) -> None:
+    if value:
+        import platform
+
+        import torch
+
+        from . import __version__
+
+        typer.echo(f"bayesense {__version__} (torch {torch.__version__}, Python {platform.python_version()})")
+        raise typer.Exit(0)
+
+
+@app.callback()
+def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+                                       help="Print the bayesense, torch and Python versions and exit.")) -> None:
+    pass
+
+
 app.add_typer(viscosity_app, name="viscosity")
 app.add_typer(softrobot_app, name="softrobot")
 

@@ -1,0 +1,7 @@
+"""``python -m bayesense``: the same command line as ``bayesense``."""
+
+import sys
+
+from .cli import main
+
+sys.exit(main())
