@@ -607,3 +607,19 @@ def test_discrepancy_fit_is_scaled_along_theta():
     assert torch.equal(Sd, base[0]) and ls == base[1]
     torch.testing.assert_close(field.var, base[2].var * ts["kappa"], rtol=1e-14, atol=0)
     assert info["var_mean"] == pytest.approx(float(field.var.mean()), rel=1e-14)
+
+
+@pytest.mark.parametrize("strategy", ["active", "random", "grid", "frequency"])
+def test_step_one_is_the_models_recorded_first_action(gp, strategy):
+    """Step 1 uses the normalization action the model records (``meta['first_action']``): the paper's
+    (0.5 Hz, 0°) for every model bayesense trains; another recorded one is honoured, the same in the
+    simulation loop and in the streaming estimator."""
+    from bayesense.api import ViscosityEstimator
+
+    assert V.model_first_action(gp) == (0.5, 0.0) == V.FIRST_ACTION
+    other = GP(gp.params, gp.hyper, meta={**gp.meta, "first_action": [0.62, -7.5]})
+    run = V.run_estimation(other, 30.0, strategy, steps=2, seed=3)
+    assert (run.steps[0].frequency_hz, run.steps[0].angle_deg) == (0.62, -7.5)
+    assert ViscosityEstimator(model=other, strategy=strategy, seed=3).next_action() == (0.62, -7.5)
+    legacy = GP(gp.params, gp.hyper, meta={k: v for k, v in gp.meta.items() if k != "first_action"})
+    assert V.model_first_action(legacy) == V.FIRST_ACTION

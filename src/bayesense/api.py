@@ -82,7 +82,7 @@ class ViscosityEstimator:
         V._check_model(self.gp)
         self.box = V.model_box(self.gp)
         self._run = RunBelief(self.gp, (pm, pv))
-        self._strategy = make_strategy(strategy, self.box, V.FIRST_ACTION, steps, gp=self.gp,
+        self._strategy = make_strategy(strategy, self.box, V.model_first_action(self.gp), steps, gp=self.gp,
                                        **({"time_cap_s": time_cap_s, "objective_factory": lambda _b: self._run.objective()}
                                           if strategy == "active" else {}))
         self._gen = torch.Generator().manual_seed(seed)

@@ -522,6 +522,13 @@ def model_box(gp: GP) -> ActionBox:
     return ActionBox(tuple(lo), tuple(hi), BOX.names, BOX.units)
 
 
+def model_first_action(gp: GP) -> tuple[float, float]:
+    """The step-1 (normalization) action the model records in its meta (``first_action``, checked
+    against its box on loading); :data:`FIRST_ACTION` for models that do not record one."""
+    fa = gp.meta.get("first_action", FIRST_ACTION)
+    return (float(fa[0]), float(fa[1]))
+
+
 THETA_JITTER_MAX = 1.0  # the bound estimate_theta_jitter fits the θ jitter's variance within (its max_var)
 LOG_SCALE_MAX = 700.0  # |log s(x)| of the whitening: exp of it stays a finite, non-zero float64
 
@@ -850,7 +857,7 @@ def run_estimation(
         raise ConfigError(f"rig must be a bayesense.sim.bottle.BottleRig (or None: the default rig), got {type(rig).__name__}")
     box = model_box(gp)
     rb = RunBelief(gp, (pm, pv))
-    strat = make_strategy(strategy, box, FIRST_ACTION, steps, gp=gp,
+    strat = make_strategy(strategy, box, model_first_action(gp), steps, gp=gp,
                           **({"time_cap_s": time_cap_s, "objective_factory": lambda _b: rb.objective()}
                              if strategy == "active" else {}))
     rig = rig or BottleRig()
@@ -1235,7 +1242,7 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
             r, t = visited[i]
             states.append((f"{r.liquid} seed {r.seed} after step {t}", t, _replayed_belief(gp, r, t)))  # type: ignore[attr-defined]
     opt_rows = []
-    searcher = make_strategy("active", box, FIRST_ACTION, gp=gp, time_cap_s=cfg.time_cap_s)  # the loop's search
+    searcher = make_strategy("active", box, model_first_action(gp), gp=gp, time_cap_s=cfg.time_cap_s)  # the loop's search
     gen = torch.Generator().manual_seed(seed)
     grid = box.grid(201)
     for j, (label, t, rb) in enumerate(states):
