@@ -149,6 +149,13 @@ class ViscosityEstimator:
                         self._last_select_ms, prepare_ms)
 
 
+def _scalar(v, name: str) -> float:
+    """A step's value as a float (the slow path of :meth:`SoftRobotEstimator.step`; a float skips it)."""
+    from .sim.pneunet import real_scalar
+
+    return real_scalar(v, name)
+
+
 class SoftRobotEstimator:
     """Streaming bending-angle estimation for the PneuNet actuator, one call per 25 Hz sample.
 
@@ -160,21 +167,36 @@ class SoftRobotEstimator:
     """
 
     def __init__(self, method: str = "gpr-ekf", models=None, seed: int = 0):
+        from .errors import ConfigError
         from .experiments import softrobot as S
+        from .sim.pneunet import check_seed
 
+        if not isinstance(method, str) or method not in S.METHODS:  # options first: loading may train
+            raise ConfigError(f"unknown method {method!r}; choose from {', '.join(S.METHODS)}")
+        seed = check_seed(seed)
         self.models = models if isinstance(models, S.SoftRobotModels) else S.load_models(models)
         self.method = method
         self._stream = S.make_estimator(method, self.models, seed=seed).stream()
+        self._range = self.models.pressure_range_kpa
         self.step_count = 0
 
     def step(self, pressure_kpa: float, sensor_v: float) -> Estimate:
-        """Consume the nominal pressure u_t [kPa] and sensor voltage y_t [V]; return the angle estimate [deg]."""
-        u, y = float(pressure_kpa), float(sensor_v)
+        """Consume the nominal pressure u_t [kPa] and sensor voltage y_t [V]; return the angle estimate [deg].
+
+        Both are checked before the filter moves: a refused step leaves the estimator as it was.
+
+        Raises:
+            OutOfDomainError: not a real number (None, a string, a bool, complex), or a pressure
+                outside the models' trained range. ShapeError: an array that is not a single value.
+            NonFiniteError: NaN/inf.
+        """
+        u = pressure_kpa if type(pressure_kpa) is float else _scalar(pressure_kpa, "pressure_kpa")
+        y = sensor_v if type(sensor_v) is float else _scalar(sensor_v, "sensor_v")
         if not (math.isfinite(u) and math.isfinite(y)):
             from .errors import NonFiniteError
 
             raise NonFiniteError(f"pressure and sensor must be finite; got pressure={u}, sensor={y}")
-        lo, hi = self.models.pressure_range_kpa
+        lo, hi = self._range
         if not lo <= u <= hi:
             from .errors import OutOfDomainError
 

@@ -58,6 +58,7 @@ import numpy as np
 import torch
 
 from .. import __version__
+from ..checks import is_int, is_real
 from ..errors import (
     ConfigError,
     DataFileError,
@@ -78,8 +79,8 @@ from ..models.baselines import (
     save_rnn,
 )
 from ..models.cvae import CVAE, fit_cvae, load_cvae, save_cvae
-from ..sim.pneunet import P_MAX_KPA, P_MIN_KPA, run
-from ..sim.pneunet_data import TEST_OFFSETS, nrmse, test_signals
+from ..sim.pneunet import MAX_SEED, P_MAX_KPA, P_MIN_KPA, check_seed, real_array, real_scalar, run
+from ..sim.pneunet_data import TEST_DURATION_S, TEST_OFFSETS, nrmse, test_signals
 from .softrobot_data import Record, TrainingData, simulated_training_data
 from .softrobot_estimators import (
     METHODS,
@@ -133,6 +134,8 @@ __all__ = [
 EXPERIMENT = "softrobot"
 MODELS_FORMAT = "bayesense.softrobot-models"
 MODELS_FORMAT_VERSION = 1
+MIN_TRAIN_SAMPLES = 100  # TrainConfig.max_samples: fewer leaves the sparse GPs and the CVAEs nothing to fit
+MAX_CAL_OFFSET_KPA = 30.0  # calibration_signals: the sequences keep 73 - 2 * offset kPa of span at least
 MIN_SAMPLES = 10  # 0.4 s at 25 Hz: the shortest record the estimators accept
 ROBUSTNESS_SEED_OFFSET = 5000  # benchmark's random sequences: calibration_signals(seed + 5000), never the calibration seed
 SAMPLE_RATE_HZ = 25.0
@@ -216,7 +219,12 @@ def denoise_labels(camera_deg, noise_sd_deg: float | None = None,
     """
     from scipy.ndimage import gaussian_filter1d
 
-    x = np.asarray(camera_deg, dtype=float)
+    x = _labels(camera_deg)
+    if noise_sd_deg is not None and not (is_real(noise_sd_deg) and math.isfinite(noise_sd_deg) and noise_sd_deg >= 0):
+        raise ConfigError(f"noise_sd_deg must be a finite sd >= 0 deg (or None: estimated), got {noise_sd_deg!r}")
+    if (isinstance(widths, str) or not isinstance(widths, Sequence) or not widths
+            or not all(is_real(w) and math.isfinite(w) and 0 < w <= x.size for w in widths)):
+        raise ConfigError(f"widths must be a non-empty sequence of kernel sds in (0, {x.size}] samples, got {widths!r}")
     sc = camera_noise_sd(x) if noise_sd_deg is None else float(noise_sd_deg)
     sure = {}
     best, best_w = None, None
@@ -315,6 +323,22 @@ class TrainConfig:
     dbn: DBNConfig = field(default_factory=DBNConfig)
     calibration: CalibrationConfig | None = field(default_factory=lambda: CalibrationConfig())
 
+    def __post_init__(self) -> None:
+        for n in ("num_inducing", "num_inducing_ss", "hyper_subset", "gp_max_rounds", "cvae_max_epochs",
+                  "cvae_patience", "rnn_window", "rnn_hidden", "rnn_max_epochs"):
+            _check_int(self, n, 1)
+        _check_int(self, "exact_subset", 0)
+        for n in ("cvae_lr", "cvae_max_seconds", "rnn_max_seconds"):
+            v = getattr(self, n)
+            if not (is_real(v) and math.isfinite(v) and v > 0):
+                raise ConfigError(f"TrainConfig.{n} must be a finite number > 0, got {v!r}")
+        if self.max_samples is not None:
+            _check_int(self, "max_samples", MIN_TRAIN_SAMPLES)
+        if not isinstance(self.dbn, DBNConfig):
+            raise ConfigError(f"TrainConfig.dbn must be a DBNConfig, got {self.dbn!r}")
+        if self.calibration is not None and not isinstance(self.calibration, CalibrationConfig):
+            raise ConfigError(f"TrainConfig.calibration must be a CalibrationConfig or None, got {self.calibration!r}")
+
     @classmethod
     def quick(cls) -> TrainConfig:
         """A small configuration (tests, smoke runs): seconds, not minutes."""
@@ -328,6 +352,37 @@ class TrainConfig:
         d["dbn"] = self.dbn.to_json()
         d["calibration"] = None if self.calibration is None else dict(self.calibration.__dict__)
         return d
+
+
+def _check_int(cfg, name: str, lo: int, hi: int | None = None) -> None:
+    v = getattr(cfg, name)
+    if not (is_int(v) and v >= lo and (hi is None or v <= hi)):
+        rng = f">= {lo}" if hi is None else f"in {lo} … {hi}"
+        raise ConfigError(f"{type(cfg).__name__}.{name} must be an integer {rng}, got {v!r}")
+
+
+def _check_methods(methods) -> tuple[str, ...]:
+    """A non-empty sequence of distinct method names (a lone string is refused, not split into letters)."""
+    if isinstance(methods, str) or not isinstance(methods, Sequence):
+        raise ConfigError(f"methods must be a sequence of method names such as ('gpr-ekf',), got {methods!r}")
+    if not methods:
+        raise ConfigError(f"methods is empty; name at least one of {', '.join(METHODS)}")
+    for m in methods:
+        if not isinstance(m, str) or m not in METHODS:
+            raise ConfigError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    if len(set(methods)) != len(methods):
+        raise ConfigError(f"methods lists a method twice: {list(methods)}")
+    return tuple(methods)
+
+
+def _check_models(models) -> None:
+    if not isinstance(models, SoftRobotModels):
+        raise ConfigError(f"models must be a SoftRobotModels (load_models or train_models), got {models!r}"[:300])
+
+
+def _pf_seed(seed: int, k: int) -> int:
+    """The particle filter's stream ``seed * 1000 + k`` (kept within a generator's 63-bit range)."""
+    return (int(seed) * 1000 + k) % (MAX_SEED + 1)
 
 
 def _gp_metrics(gp: GP, X: np.ndarray, Y: np.ndarray) -> dict:
@@ -391,10 +446,15 @@ def train_models(seed: int = 0, config: TrainConfig | None = None,
     Returns:
         :class:`SoftRobotModels` with ``info`` holding timings and held-out accuracies.
     """
-    cfg = config or TrainConfig()
+    cfg = TrainConfig() if config is None else config
     say = progress or (lambda s: None)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise ConfigError(f"seed must be an integer, got {seed!r}")
+    check_seed(seed)
+    if not isinstance(cfg, TrainConfig):
+        raise ConfigError(f"config must be a TrainConfig, got {config!r}")
+    if data is not None and not isinstance(data, TrainingData):
+        raise ConfigError(f"data must be a TrainingData (softrobot_data.read_training_log), got {data!r}"[:300])
     t_all = time.perf_counter()
     if data is None:
         say("collecting training data on the rig")
@@ -547,6 +607,7 @@ def save_models(models: SoftRobotModels, out_dir) -> Path:
 
     from ..outputs import install
 
+    _check_models(models)
     out = check_models_output(out_dir, option="model folder")
     exists = out.is_dir()
     parent = out.parent if str(out.parent) else Path(".")
@@ -587,6 +648,8 @@ def _load_dir(d: Path) -> SoftRobotModels:
     if not mpath.exists():
         raise ModelFileError(f"{d} holds no {MANIFEST}; it is not a soft-robot model folder "
                              f"(train one with `bayesense softrobot train --out {d}`)")
+    if not mpath.is_file():
+        raise ModelFileError(f"{mpath} is not a file; it is not a soft-robot model folder")
     try:
         manifest = json.loads(mpath.read_text(encoding="utf-8"))
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
@@ -594,14 +657,21 @@ def _load_dir(d: Path) -> SoftRobotModels:
     if not isinstance(manifest, dict) or manifest.get("format") != MODELS_FORMAT:
         raise ModelFileError(f"{mpath} is not a soft-robot model manifest (format {MODELS_FORMAT!r})")
     ver = manifest.get("format_version")
-    if not isinstance(ver, int) or not 1 <= ver <= MODELS_FORMAT_VERSION:
+    if not is_int(ver) or not 1 <= ver <= MODELS_FORMAT_VERSION:
         raise ModelFileError(f"{mpath} has format version {ver!r}; this bayesense reads 1..{MODELS_FORMAT_VERSION}")
+    if manifest.get("experiment", EXPERIMENT) != EXPERIMENT:
+        raise ModelFileError(f"{mpath} is for experiment {manifest.get('experiment')!r}, expected {EXPERIMENT!r}")
     files = manifest.get("files") or {}
+    if not isinstance(files, dict):
+        raise ModelFileError(f"{mpath}: 'files' must be an object mapping each model to its file, got {files!r}"[:300])
     paths = {}
     for k, default in _FILES.items():
         entry = files.get(k) or {"name": default}
-        p = d / entry.get("name", default)
-        if not p.exists():
+        name = entry.get("name", default) if isinstance(entry, dict) else None
+        if not (isinstance(name, str) and name and Path(name).name == name and name not in (".", "..")):
+            raise ModelFileError(f"{mpath}: the entry of {k!r} must name a file inside the folder, got {entry!r}"[:300])
+        p = d / name
+        if not p.is_file():
             raise ModelFileError(f"{d}: model file {p.name} is missing; retrain with `bayesense softrobot train`")
         if "sha256" in entry and _sha256(p) != entry["sha256"]:
             raise ModelFileError(f"{p}: checksum does not match {MANIFEST}; the file is corrupt or was replaced")
@@ -610,19 +680,43 @@ def _load_dir(d: Path) -> SoftRobotModels:
         cfg = DBNConfig.from_json(manifest.get("dbn_config") or {})
     except (TypeError, ConfigError) as exc:
         raise ModelFileError(f"{mpath}: invalid dbn_config ({exc})") from exc
+    info = _check_info(manifest.get("info") or {}, mpath)
+    gps = {}
+    for k, role in (("actuator_gp", "actuator"), ("sensor_gp", "sensor"), ("ss_transition_gp", "ss_transition"),
+                    ("ss_sensor_gp", "ss_sensor")):
+        gps[k] = load(paths[k], expect_experiment=EXPERIMENT)
+        got = gps[k].meta.get("role", role)
+        if got != role or gps[k].params.input_dim != len(_GP_INPUTS[role]):
+            raise ModelFileError(f"{paths[k]} holds the {got!r} GP with {gps[k].params.input_dim} inputs; {k} must be the "
+                                 f"{role!r} GP with inputs {_GP_INPUTS[role]} (a file of another role was put there)")
+    cvaes = {k: load_cvae(paths[k]) for k in ("actuator_cvae", "sensor_cvae")}
+    for k, c in cvaes.items():
+        if (c.config.cond_dim, c.config.target_dim) != (3, 1):
+            raise ModelFileError(f"{paths[k]}: a CVAE of {c.config.cond_dim} inputs and {c.config.target_dim} targets; "
+                                 f"{k} must have 3 inputs and 1 target")
     return SoftRobotModels(
-        actuator_gp=load(paths["actuator_gp"], expect_experiment=EXPERIMENT),
-        sensor_gp=load(paths["sensor_gp"], expect_experiment=EXPERIMENT),
-        ss_transition_gp=load(paths["ss_transition_gp"], expect_experiment=EXPERIMENT),
-        ss_sensor_gp=load(paths["ss_sensor_gp"], expect_experiment=EXPERIMENT),
-        actuator_cvae=load_cvae(paths["actuator_cvae"]),
-        sensor_cvae=load_cvae(paths["sensor_cvae"]),
+        **gps, **cvaes,
         polyfit=load_polyfit(paths["polyfit"]),
         rnn=load_rnn(paths["rnn"]),
         dbn_config=cfg,
-        info=manifest.get("info") or {},
+        info=info,
         cvae_target=_cvae_target(manifest, mpath),
     )
+
+
+def _check_info(info, mpath: Path) -> dict:
+    """The manifest's training record: an object whose pressure range and rate, when given, are usable."""
+    if not isinstance(info, dict):
+        raise ModelFileError(f"{mpath}: 'info' must be an object, got {type(info).__name__}")
+    r = info.get("pressure_range_kpa", [P_MIN_KPA, P_MAX_KPA])
+    if not (isinstance(r, list | tuple) and len(r) == 2 and all(is_real(v) and math.isfinite(v) for v in r)
+            and 0 <= r[0] <= r[1]):
+        raise ModelFileError(f"{mpath}: info.pressure_range_kpa must be [low, high] kPa with 0 <= low <= high, "
+                             f"got {r!r}"[:300])
+    rate = info.get("sample_rate_hz", SAMPLE_RATE_HZ)
+    if not (is_real(rate) and math.isfinite(rate) and rate > 0):
+        raise ModelFileError(f"{mpath}: info.sample_rate_hz must be a finite rate > 0 Hz, got {rate!r}")
+    return info
 
 
 def _cvae_target(manifest: dict, mpath: Path) -> str:
@@ -643,6 +737,8 @@ def load_models(path=None, *, progress: Callable[[str], None] | None = None) -> 
         ModelFileError: the folder is missing, incomplete, corrupt or for another experiment.
     """
     if path is not None:
+        if not isinstance(path, str | os.PathLike):
+            raise ModelFileError(f"a model folder is a path (str or os.PathLike), got {type(path).__name__}: {path!r}"[:300])
         return _load_dir(Path(path))
     d = default_model_dir()
     if (d / MANIFEST).exists():
@@ -667,7 +763,12 @@ def validate_nominal_pressure(p, offset_kpa: float = 0.0, trained_range=(P_MIN_K
     Raises:
         ShapeError, NonFiniteError, InsufficientDataError, OutOfDomainError.
     """
+    p = real_array(p, name)
     u, _ = validate_record(p, np.zeros(np.shape(p)), min_len=MIN_SAMPLES)
+    offset_kpa = real_scalar(offset_kpa, "offset_kpa")
+    if not (isinstance(trained_range, tuple | list) and len(trained_range) == 2
+            and all(is_real(v) and not math.isnan(v) for v in trained_range) and trained_range[0] <= trained_range[1]):
+        raise ConfigError(f"trained_range must be (low, high) kPa with low <= high, got {trained_range!r}")
     lo, hi = trained_range
     if u.min() < lo:
         i = int(np.argmin(u))
@@ -730,6 +831,13 @@ def calibration_signals(seed: int, n: int = 12, duration_s: float = 40.0,
     Returns:
         ``{name: (nominal pressure (T,) kPa, offset kPa)}``.
     """
+    seed = check_seed(seed)
+    if not (is_int(n) and n >= 1):
+        raise ConfigError(f"n must be an integer >= 1, got {n!r}")
+    if not (is_real(duration_s) and math.isfinite(duration_s) and MIN_SAMPLES / SAMPLE_RATE_HZ <= duration_s <= 3600.0):
+        raise ConfigError(f"duration_s must be from {MIN_SAMPLES / SAMPLE_RATE_HZ:g} to 3600 s, got {duration_s!r}")
+    if not (is_real(max_offset_kpa) and math.isfinite(max_offset_kpa) and 0 <= max_offset_kpa <= MAX_CAL_OFFSET_KPA):
+        raise ConfigError(f"max_offset_kpa must be in 0 … {MAX_CAL_OFFSET_KPA:g} kPa, got {max_offset_kpa!r}")
     rng = np.random.default_rng([int(seed), 4242])
     T = int(round(duration_s * SAMPLE_RATE_HZ))
     t = np.arange(T) / SAMPLE_RATE_HZ
@@ -767,6 +875,20 @@ def calibration_signals(seed: int, n: int = 12, duration_s: float = 40.0,
     return out
 
 
+def _labels(camera_deg, name: str = "camera_deg") -> np.ndarray:
+    """Angle labels of one record: 1-D, finite, at least 3 samples."""
+    x = real_array(camera_deg, name)
+    if x.ndim != 1:
+        raise ShapeError(f"{name} must be 1-D (T,), got shape {x.shape}")
+    if x.size < 3:
+        raise InsufficientDataError(f"{name} has {x.size} samples; at least 3 are needed")
+    if not np.all(np.isfinite(x)):
+        from ..errors import NonFiniteError
+
+        raise NonFiniteError(f"{name} holds NaN/inf (first at index {int(np.flatnonzero(~np.isfinite(x))[0])})")
+    return x
+
+
 def camera_noise_sd(camera_deg) -> float:
     r"""Robust estimate of the camera-label noise sd from a record's labels alone (deg).
 
@@ -774,7 +896,7 @@ def camera_noise_sd(camera_deg) -> float:
     second differences at 25 Hz are small except at steps, which the median absolute deviation
     ignores: :math:`\hat\sigma = 1.4826\,\mathrm{MAD}(\Delta^2 x)/\sqrt 6`.
     """
-    d2 = np.diff(np.asarray(camera_deg, dtype=float), 2)
+    d2 = np.diff(_labels(camera_deg), 2)
     return float(1.4826 * np.median(np.abs(d2 - np.median(d2))) / math.sqrt(6.0))
 
 
@@ -798,6 +920,20 @@ class CalibrationConfig:
     pf_noise_scales: tuple[float, ...] = (1.0, 1.5, 2.0)
     runs: int = 8
     duration_s: float = 30.0
+
+    def __post_init__(self) -> None:
+        for n, lo, strict in (("walks_kpa", 0.0, False), ("noise_scales", 0.0, True), ("jitters_deg", 0.0, False),
+                              ("pf_noise_scales", 0.0, True)):
+            g = getattr(self, n)
+            ok = isinstance(g, tuple | list) and len(g) > 0 and all(
+                is_real(v) and math.isfinite(v) and (v > lo if strict else v >= lo) for v in g)
+            if not ok:
+                raise ConfigError(f"CalibrationConfig.{n} must be a non-empty tuple of finite numbers "
+                                  f"{'>' if strict else '>='} {lo:g}, got {g!r}")
+        _check_int(self, "runs", 1)
+        v = self.duration_s
+        if not (is_real(v) and math.isfinite(v) and MIN_SAMPLES / SAMPLE_RATE_HZ <= v <= 3600.0):
+            raise ConfigError(f"CalibrationConfig.duration_s must be from {MIN_SAMPLES / SAMPLE_RATE_HZ:g} to 3600 s, got {v!r}")
 
     @classmethod
     def quick(cls) -> CalibrationConfig:
@@ -830,7 +966,13 @@ def calibrate_dbn(models: SoftRobotModels, seed: int, cfg: CalibrationConfig | N
         ``(DBNConfig, report)``; the report holds every score and, for information only, the
         truth-based nRMSE and coverage of each candidate on the calibration runs.
     """
-    cfg = cfg or CalibrationConfig()
+    _check_models(models)
+    seed = check_seed(seed)
+    cfg = CalibrationConfig() if cfg is None else cfg
+    if not isinstance(cfg, CalibrationConfig):
+        raise ConfigError(f"cfg must be a CalibrationConfig, got {cfg!r}")
+    if camera_sd_deg is not None and not (is_real(camera_sd_deg) and math.isfinite(camera_sd_deg) and camera_sd_deg > 0):
+        raise ConfigError(f"camera_sd_deg must be a finite sd > 0 deg (or None: estimated), got {camera_sd_deg!r}")
     adv = progress or (lambda n=1: None)
     signals = calibration_signals(seed, n=cfg.runs, duration_s=cfg.duration_s)
     # start from the models as learned (whatever an earlier calibration chose is not reused)
@@ -946,9 +1088,18 @@ def evaluate(models: SoftRobotModels, signals: dict[str, tuple[np.ndarray, float
         ``{"results": {method: {signal: [SignalResult per seed]}}, "runs": {signal: [Run per seed]}}``
         (``runs`` only with ``keep``).
     """
-    for m in methods:
-        if m not in METHODS:
-            raise ConfigError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    _check_models(models)
+    methods = _check_methods(methods)
+    if not isinstance(signals, dict) or not signals:
+        raise ConfigError(f"signals must be a non-empty dict {{name: (pressure (T,) kPa, offset kPa)}}, got {signals!r}"[:300])
+    for sname, sig in signals.items():
+        if not (isinstance(sig, tuple | list) and len(sig) == 2):
+            raise ShapeError(f"signal {sname!r} must be a pair (nominal pressure (T,) kPa, hidden offset kPa)")
+    if isinstance(seeds, str) or not isinstance(seeds, Sequence) or not seeds:
+        raise ConfigError(f"seeds must be a non-empty sequence of integers, got {seeds!r}")
+    seeds = [check_seed(sd) for sd in seeds]
+    if config is not None and not isinstance(config, DBNConfig):
+        raise ConfigError(f"config must be a DBNConfig or None (the models' own), got {config!r}")
     adv = progress or (lambda n=1: None)
     results: dict = {m: {s: [] for s in signals} for m in methods}
     runs: dict = {s: [] for s in signals}
@@ -970,7 +1121,7 @@ def _evaluate_into(models, signals, methods, seeds, keep, config, adv, results, 
             truth = rec.truth.angle_deg
             if keep:
                 runs[sname].append(rec)
-            ests = run_methods(models, rec.pressure_kpa, rec.sensor_v, methods, int(seed) * 1000 + si,
+            ests = run_methods(models, rec.pressure_kpa, rec.sensor_v, methods, _pf_seed(seed, si),
                                config=config, progress=adv)
             for m, e in ests.items():
                 results[m][sname].append(SignalResult(100.0 * float(nrmse(e.mean, truth)), _coverage(e, truth),
@@ -989,6 +1140,10 @@ def run_methods(models: SoftRobotModels, pressure_kpa, sensor_v, methods: Sequen
     Returns:
         ``{method: Estimate}`` in the order of ``methods``.
     """
+    _check_models(models)
+    methods = _check_methods(methods)
+    seed = check_seed(seed)
+    validate_record(pressure_kpa, sensor_v)
     adv = progress or (lambda n=1: None)
     out = {}
     for m in methods:
@@ -1034,21 +1189,27 @@ def filter_log(models: SoftRobotModels, record: Record, methods: Sequence[str] =
     """
     from .softrobot_data import check_pressure_range, require_rate_match
 
-    for m in methods:
-        if m not in METHODS:
-            raise ConfigError(f"unknown method {m!r}; choose from {', '.join(METHODS)}")
+    _check_models(models)
+    methods = _check_methods(methods)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise ConfigError(f"seed must be an integer, got {seed!r}")
+    check_seed(seed)
+    if not isinstance(record, Record):
+        raise ConfigError(f"record must be a softrobot_data.Record (read_log), got {type(record).__name__}")
     require_rate_match(record, models.info.get("sample_rate_hz", SAMPLE_RATE_HZ))
     check_pressure_range(record, *models.pressure_range_kpa)
     u, y = validate_record(record.pressure_kpa, record.sensor_v, min_len=MIN_SAMPLES)
     ref = record.camera_deg
+    if ref is not None and ref.shape != u.shape:
+        raise ShapeError(f"the angle column has {ref.size} samples but the record has {u.size}")
+    if ref is not None and not np.all(np.isfinite(ref)):
+        raise DataFileError(f"{record.where(int(np.flatnonzero(~np.isfinite(ref))[0]))}: the angle column holds NaN/inf")
     if ref is not None and float(np.ptp(ref)) <= 0:
         where = f"{record.path}: " if record.path is not None else ""
         raise DataFileError(f"{where}the angle column is constant ({ref[0]:g} deg); nRMSE against it is undefined "
                             "(leave the column out to get the estimates only)")
     with _OneThread():
-        ests = run_methods(models, u, y, methods, int(seed) * 1000, progress=progress)
+        ests = run_methods(models, u, y, methods, _pf_seed(seed, 0), progress=progress)
     metrics = {}
     for m, e in ests.items():
         metrics[m] = {"nrmse_pct": None if ref is None else 100.0 * float(nrmse(e.mean, ref)),
@@ -1154,6 +1315,21 @@ class BenchmarkConfig:
     robustness_duration_s: float = 40.0
     is_quick: bool = False
 
+    def __post_init__(self) -> None:
+        _check_int(self, "seeds", 1, 1000)
+        _check_int(self, "robustness_runs", 0, 1000)
+        lo, hi = MIN_SAMPLES / SAMPLE_RATE_HZ, TEST_DURATION_S
+        for n in ("duration_s", "robustness_duration_s"):
+            v = getattr(self, n)
+            if n == "duration_s" and v is None:
+                continue
+            if not (is_real(v) and math.isfinite(v) and lo <= v <= (hi if n == "duration_s" else 3600.0)):
+                top = f"{hi:g} s (the test signals' length)" if n == "duration_s" else "3600 s"
+                raise ConfigError(f"BenchmarkConfig.{n} must be a duration from {lo:g} s to {top}, got {v!r}")
+        for n in ("figures", "is_quick"):
+            if not isinstance(getattr(self, n), bool):
+                raise ConfigError(f"BenchmarkConfig.{n} must be True or False, got {getattr(self, n)!r}")
+
     @classmethod
     def quick(cls) -> BenchmarkConfig:
         return cls(seeds=1, duration_s=16.0, figures=True, robustness_runs=2, robustness_duration_s=10.0,
@@ -1174,7 +1350,14 @@ def run_benchmark(models: SoftRobotModels, cfg: BenchmarkConfig | None = None, s
     ``models``) and, with ``cfg.figures``, ``fig8_data.png``, ``fig10_estimates.png``,
     ``fig12_particles.png``.
     """
-    cfg = cfg or BenchmarkConfig()
+    cfg = BenchmarkConfig() if cfg is None else cfg
+    if not isinstance(cfg, BenchmarkConfig):
+        raise ConfigError(f"cfg must be a BenchmarkConfig, got {cfg!r}")
+    _check_models(models)
+    methods = _check_methods(methods)
+    seed = check_seed(seed)
+    if int(seed) + cfg.seeds - 1 > MAX_SEED:
+        raise ConfigError(f"seed {seed} + {cfg.seeds} seeds runs past 2**63 - 1")
     t0 = time.perf_counter()
     signals = cfg.signals()
     seeds = [int(seed) + k for k in range(cfg.seeds)]

@@ -20,13 +20,15 @@ runs do (:mod:`bayesense.experiments.softrobot_estimators`).
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from ..errors import ConfigError, DataFileError
-from ..sim.pneunet import Run, run
+from ..checks import is_int, is_real
+from ..errors import ConfigError, DataFileError, ShapeError
+from ..sim.pneunet import Run, check_seed, real_array, run
 from ..sim.pneunet_data import N_EPOCHS, SAMPLE_RATE_HZ, TEST_OFFSETS, collect_training_data, test_signals
 
 __all__ = [
@@ -66,6 +68,11 @@ class LogColumns:
     sensor: str = "sensor_v"
     time: str = "time_s"
 
+    def __post_init__(self) -> None:
+        names = [self.pressure, self.angle, self.sensor, self.time]
+        if not all(isinstance(n, str) and n for n in names) or len(set(names)) != len(names):
+            raise ConfigError(f"LogColumns needs four distinct, non-empty column names, got {names!r}")
+
     def to_json(self) -> dict:
         return dict(self.__dict__)
 
@@ -90,6 +97,23 @@ class Record:
     dt_s: float
     path: Path | None = None
     line_numbers: tuple[int, ...] | None = field(default=None, repr=False, compare=False)
+
+    def __post_init__(self) -> None:
+        arrays = {"pressure_kpa": self.pressure_kpa, "sensor_v": self.sensor_v, "camera_deg": self.camera_deg}
+        for name, a in arrays.items():
+            if a is None and name == "camera_deg":
+                continue
+            a = real_array(a, f"Record.{name}")  # the same array when it is float64 already
+            if a.ndim != 1:
+                raise ShapeError(f"Record.{name} must be 1-D (T,), got shape {a.shape}")
+            object.__setattr__(self, name, a)
+        n = self.pressure_kpa.size
+        for name in ("sensor_v", "camera_deg"):
+            a = getattr(self, name)
+            if a is not None and a.size != n:
+                raise ShapeError(f"Record.{name} has {a.size} samples but pressure_kpa has {n}")
+        if not (is_real(self.dt_s) and math.isfinite(self.dt_s) and self.dt_s > 0):
+            raise ConfigError(f"Record.dt_s must be a finite sample period > 0 s, got {self.dt_s!r}")
 
     def __len__(self) -> int:
         return int(self.pressure_kpa.shape[0])
@@ -141,6 +165,7 @@ class TrainingData:
 # ------------------------------------------------------------------------------------------------
 def simulated_training_data(seed: int) -> TrainingData:
     """The paper's training record on the rig (:func:`~bayesense.sim.pneunet_data.collect_training_data`)."""
+    seed = check_seed(seed)
     ds = collect_training_data(int(seed))
     return TrainingData(ds.train, ds.valid, {"kind": "simulator", "seed": int(seed),
                                              "valid_fraction": len(ds.valid) / (len(ds.train) + len(ds.valid))})
@@ -163,6 +188,7 @@ def simulated_log(signal: str = "training", seed: int = 0, angle: str = "camera"
     """
     if angle not in ("camera", "truth"):
         raise ConfigError(f"angle must be 'camera' or 'truth', got {angle!r}")
+    seed = check_seed(seed)
     if signal == "training":
         d = simulated_training_data(seed)
         parts, off = (d.train, d.valid), 0.0
@@ -191,13 +217,20 @@ def split_record(record: Record, valid_fraction: float = VALID_FRACTION, source:
         ConfigError: ``valid_fraction`` outside (0, 0.5]. DataFileError: no angle labels, or too
             few samples on either side.
     """
-    f = float(valid_fraction)
+    f = float(valid_fraction) if is_real(valid_fraction) else math.nan
     if not (math.isfinite(f) and 0.0 < f <= 0.5):
         raise ConfigError(f"the validation fraction must be in (0, 0.5], got {valid_fraction!r}")
+    if not isinstance(record, Record):
+        raise ConfigError(f"record must be a Record (read_log), got {type(record).__name__}")
     where = f"{record.path}: " if record.path is not None else ""
     if record.camera_deg is None:
         raise DataFileError(f"{where}training needs the angle labels; the record has no angle column")
     T = len(record)
+    for name in ("pressure_kpa", "sensor_v", "camera_deg"):
+        a = getattr(record, name)
+        if not np.all(np.isfinite(a)):
+            raise DataFileError(f"{where}{record.where(int(np.flatnonzero(~np.isfinite(a))[0]))}: {name} is NaN/inf; "
+                                "training needs finite values")
     if T < MIN_TRAIN_ROWS:
         raise DataFileError(f"{where}{T} rows; training needs at least {MIN_TRAIN_ROWS} rows "
                             f"({MIN_TRAIN_ROWS / record.rate_hz:g} s at {record.rate_hz:g} Hz)")
@@ -230,7 +263,13 @@ def read_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColumns | Non
     """
     from ..tables import check_rate, numeric_column, read_table, require_columns
 
-    cols = columns or LogColumns()
+    cols = LogColumns() if columns is None else columns
+    if not isinstance(cols, LogColumns):
+        raise ConfigError(f"columns must be a LogColumns, got {columns!r}")
+    if not (is_int(min_rows) and min_rows >= 1):
+        raise ConfigError(f"min_rows must be an integer >= 1, got {min_rows!r}")
+    if not isinstance(path, str | os.PathLike):
+        raise DataFileError(f"a log is a file path (str or os.PathLike), got {type(path).__name__}: {path!r}")
     if angle not in ("required", "optional", "ignore"):
         raise ConfigError(f"angle must be 'required', 'optional' or 'ignore', got {angle!r}")
     names = [cols.pressure, cols.sensor] + ([cols.angle] if angle == "required" else [])
@@ -253,7 +292,7 @@ def read_training_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColu
                       valid_fraction: float = VALID_FRACTION) -> TrainingData:
     """A user's training log (:func:`read_log` with the angle column) split by :func:`split_record`."""
     cols = columns or LogColumns()
-    f = float(valid_fraction)
+    f = float(valid_fraction) if is_real(valid_fraction) else math.nan
     if not (math.isfinite(f) and 0.0 < f <= 0.5):  # an option error before the file is read
         raise ConfigError(f"the validation fraction must be in (0, 0.5], got {valid_fraction!r}")
     rec = read_log(path, rate_hz=rate_hz, columns=cols, angle="required", min_rows=MIN_TRAIN_ROWS)
@@ -263,8 +302,10 @@ def read_training_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColu
 
 def check_pressure_range(record: Record, lo: float, hi: float, column: str = "pressure_kpa") -> None:
     """Refuse (never clip) pressures outside the models' trained range ``[lo, hi]`` kPa, naming the row."""
+    if not all(is_real(v) and math.isfinite(v) for v in (lo, hi)) or lo > hi:
+        raise ConfigError(f"the trained range must be finite with low <= high, got [{lo!r}, {hi!r}] kPa")
     u = record.pressure_kpa
-    bad = np.flatnonzero((u < lo) | (u > hi))
+    bad = np.flatnonzero(~((u >= lo) & (u <= hi)))  # NaN is outside every range
     if bad.size:
         i = int(bad[0])
         where = f"{record.path}: " if record.path is not None else ""
@@ -308,6 +349,8 @@ def write_columns(path, data: dict[str, np.ndarray]) -> Path:
 
 def require_rate_match(record: Record, model_rate_hz: float) -> None:
     """The models are discrete-time at their training rate: a log at another rate is refused."""
+    if not (is_real(model_rate_hz) and math.isfinite(model_rate_hz) and model_rate_hz > 0):
+        raise ConfigError(f"the models' rate must be a finite number > 0 Hz, got {model_rate_hz!r}")
     if abs(record.rate_hz - float(model_rate_hz)) > 1e-9 * float(model_rate_hz):
         where = f"{record.path}: " if record.path is not None else ""
         raise ConfigError(f"{where}the log is at {record.rate_hz:g} Hz but the models were trained at "

@@ -51,11 +51,13 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from ..checks import is_int, is_real
 from ..errors import ConfigError, InsufficientDataError, NonFiniteError, ShapeError
 from ..filters import GPConditional, Linearization, Linearized, StateSpaceModel, step
 from ..filters.particle import ParticleBelief, pf_step
 from ..filters.resampling import get_resampler
 from ..gaussian import Gaussian
+from ..sim.pneunet import check_seed, real_array
 
 __all__ = [
     "METHODS",
@@ -75,6 +77,7 @@ __all__ = [
 
 METHODS = ("polyfit", "ss-ekf", "rnn", "gpr-dbn", "gpr-ekf", "vai-pf")
 PROBABILISTIC = ("ss-ekf", "gpr-dbn", "gpr-ekf", "vai-pf")
+MAX_PARTICLES = 1_000_000  # 12 MB of float32 states a step; more is a typo, not a filter
 SENSOR_MV_PER_V = 1e3  # the models work in mV: sensor voltages are ~24-30 mV with ~20 uV noise
 _F64 = torch.float64
 _F32 = torch.float32
@@ -162,8 +165,8 @@ def validate_record(pressure_kpa, sensor_v, min_len: int = 3) -> tuple[np.ndarra
     Raises:
         ShapeError, NonFiniteError, InsufficientDataError.
     """
-    u = np.asarray(pressure_kpa, dtype=float)
-    y = np.asarray(sensor_v, dtype=float)
+    u = real_array(pressure_kpa, "pressure_kpa")
+    y = real_array(sensor_v, "sensor_v")
     if u.ndim != 1 or y.ndim != 1:
         raise ShapeError(f"pressure_kpa and sensor_v must be 1-D (T,), got shapes {u.shape} and {y.shape}")
     if u.size != y.size:
@@ -219,8 +222,10 @@ class DBNConfig:
         for name in ("x0_sd_deg", "offset_prior_sd_kpa", "offset_walk_sd_kpa", "process_noise_scale",
                      "sensor_noise_scale", "pf_jitter_deg", "pf_sensor_noise_scale"):
             v = getattr(self, name)
-            if not (isinstance(v, int | float) and math.isfinite(v) and v >= 0):
+            if not (is_real(v) and math.isfinite(v) and v >= 0):
                 raise ConfigError(f"DBNConfig.{name} must be a finite number >= 0, got {v!r}")
+            if type(v) is not float:  # a numpy scalar or an int: a plain float, so the config stays JSON
+                object.__setattr__(self, name, float(v))
         for name in ("x0_sd_deg", "process_noise_scale", "sensor_noise_scale", "pf_sensor_noise_scale"):
             if getattr(self, name) <= 0:
                 raise ConfigError(f"DBNConfig.{name} must be > 0")
@@ -228,7 +233,9 @@ class DBNConfig:
             v = getattr(self, name)
             if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
                 raise ConfigError(f"DBNConfig.{name} must be an integer >= 1, got {v!r}")
-        if not 0.0 <= self.ess_threshold <= 1.0:
+        if self.num_particles > MAX_PARTICLES:
+            raise ConfigError(f"DBNConfig.num_particles must be at most {MAX_PARTICLES:,}, got {self.num_particles:,}")
+        if not (is_real(self.ess_threshold) and 0.0 <= self.ess_threshold <= 1.0):
             raise ConfigError(f"DBNConfig.ess_threshold must be in [0, 1], got {self.ess_threshold}")
         get_resampler(self.resampling)
 
@@ -247,6 +254,8 @@ class DBNConfig:
 
     @classmethod
     def from_json(cls, d: dict) -> DBNConfig:
+        if not isinstance(d, dict):
+            raise ConfigError(f"a DBNConfig is read from a JSON object (a dict), got {type(d).__name__}")
         names = set(cls().__dict__)
         return cls(**{k: v for k, v in d.items() if k in names})
 
@@ -601,8 +610,9 @@ class VaIPF(Estimator):
     probabilistic = True
 
     def __init__(self, actuator_cvae, sensor_cvae, config: DBNConfig, seed: int, increment: bool = True):
-        if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
+        if not is_int(seed):
             raise ConfigError(f"vai-pf needs an integer seed (its randomness is explicit), got {seed!r}")
+        check_seed(seed, "the vai-pf seed")
         self.config = config
         self.seed = int(seed)
         self.actuator_cvae = actuator_cvae
@@ -637,8 +647,14 @@ def make_estimator(name: str, models, *, seed: int | None = None, config: DBNCon
     Raises:
         ConfigError: unknown name, or ``vai-pf`` without a seed.
     """
-    if name not in METHODS:
+    if not isinstance(name, str) or name not in METHODS:
         raise ConfigError(f"unknown method {name!r}; choose from {', '.join(METHODS)}")
+    if not all(hasattr(models, a) for a in ("dbn_config", "actuator_gp", "sensor_cvae", "polyfit", "rnn")):
+        raise ConfigError(f"models must be a SoftRobotModels (bayesense.experiments.softrobot.load_models), got {models!r}"[:300])
+    if config is not None and not isinstance(config, DBNConfig):
+        raise ConfigError(f"config must be a DBNConfig or None (the models' own), got {config!r}")
+    if seed is not None and not isinstance(seed, int | np.integer) or isinstance(seed, bool):
+        raise ConfigError(f"seed must be an integer or None, got {seed!r}")
     cfg = config if config is not None else models.dbn_config
     if name == "polyfit":
         return PolyFitEstimator(models.polyfit)

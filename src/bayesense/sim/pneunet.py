@@ -49,6 +49,7 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 import numpy as np
 from scipy.signal import lfilter
 
+from bayesense.checks import is_int, is_real, to_numpy
 from bayesense.errors import ConfigError, InsufficientDataError, NonFiniteError, OutOfDomainError, ShapeError
 
 __all__ = [
@@ -74,6 +75,75 @@ __all__ = [
 
 P_MIN_KPA = 0.0
 P_MAX_KPA = 75.0
+MAX_SEED = 2**63 - 1
+MAX_SUBSTEPS = 1000
+MAX_ADC_BITS = 32
+
+
+def real_array(x, name: str) -> np.ndarray:
+    """``x`` as a float64 array (no copy for one already), refusing what is not real numbers.
+
+    Strings, None, bools and complex values are refused (numpy would cast a bool to 0/1 and drop an
+    imaginary part silently); a torch tensor is detached first (a ``requires_grad`` one converts).
+
+    Raises:
+        ShapeError: not convertible to an array of real numbers.
+    """
+    x = to_numpy(x)
+    if isinstance(x, np.ndarray) and x.dtype.kind == "f":
+        return np.asarray(x, dtype=float)
+    try:
+        a = np.asarray(x)
+    except (TypeError, ValueError) as exc:  # ragged nested lists
+        raise ShapeError(f"{name} could not be read as an array of real numbers ({exc})") from exc
+    if a.dtype.kind in "iuf":
+        return a.astype(float)
+    if a.dtype.kind == "O" and not any(isinstance(v, bool | np.bool_) or not is_real(v) for v in a.ravel()):
+        return a.astype(float)
+    kinds = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "non-numeric objects"}
+    raise ShapeError(f"{name} must hold real numbers, got {kinds.get(a.dtype.kind, a.dtype)} ({a.dtype})")
+
+
+def real_scalar(v, name: str, err: type = OutOfDomainError) -> float:
+    """One real number as a float: a Python/numpy int or float, or a 0-d array/tensor of one.
+
+    Raises:
+        ShapeError: an array with dimensions. ``err``: not a real number (None, a string, a bool, complex).
+    """
+    if is_real(v):
+        return float(v)
+    v = to_numpy(v)
+    if isinstance(v, np.ndarray):
+        if v.ndim != 0:
+            raise ShapeError(f"{name} must be a single number, got an array of shape {v.shape}")
+        if v.dtype.kind in "iuf":
+            return float(v)
+    raise err(f"{name} must be a real number, got {v!r}")
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    """A seed: an integer in 0 … 2**63 - 1 (numpy's and torch's generators both take it)."""
+    if not (is_int(seed) and 0 <= int(seed) <= MAX_SEED):
+        raise ConfigError(f"{name} must be an integer in 0 … 2**63 - 1, got {seed!r}")
+    return int(seed)
+
+
+def _check_reals(cfg, names) -> None:
+    """Every field in ``names`` a finite real number (not a bool, not a string)."""
+    for n in names:
+        v = getattr(cfg, n)
+        if not (is_real(v) and math.isfinite(v)):
+            raise ConfigError(f"{type(cfg).__name__}.{n} must be a finite real number, got {v!r}")
+
+
+def _real_tuple(cfg, name: str) -> np.ndarray:
+    try:
+        a = real_array(getattr(cfg, name), f"{type(cfg).__name__}.{name}")
+    except ShapeError as exc:
+        raise ConfigError(str(exc)) from exc
+    if a.ndim != 1 or not np.all(np.isfinite(a)):
+        raise ConfigError(f"{type(cfg).__name__}.{name} must be a 1-D sequence of finite numbers, got {getattr(cfg, name)!r}")
+    return a
 
 
 def _param(default, source: str):
@@ -92,6 +162,7 @@ class RegulatorConfig:
     )
 
     def __post_init__(self) -> None:
+        _check_reals(self, ("tau_s", "dead_time_s", "resolution_kpa"))
         if not (self.tau_s > 0 and self.dead_time_s >= 0 and self.resolution_kpa >= 0):
             raise ConfigError(f"regulator needs tau_s > 0, dead_time_s >= 0, resolution_kpa >= 0; got {self}")
 
@@ -112,16 +183,19 @@ class ActuatorConfig:
     creep_tau_s: tuple[float, ...] = _param((0.5, 30.0), "SPEC ranges 0.3-1 s and 20-60 s (assumed)")
 
     def __post_init__(self) -> None:
-        r = np.asarray(self.play_thresholds_kpa, dtype=float)
-        w = np.asarray(self.play_weights, dtype=float)
+        _check_reals(self, ("theta75_deg", "beta"))
+        if self.play_thresholds_kpa is None or self.play_weights is None:
+            raise ConfigError("play_thresholds_kpa and play_weights must be non-empty and of equal length")
+        r = _real_tuple(self, "play_thresholds_kpa") if np.ndim(self.play_thresholds_kpa) == 1 else np.zeros((0, 0))
+        w = _real_tuple(self, "play_weights") if np.ndim(self.play_weights) == 1 else np.zeros((0, 0))
         if r.ndim != 1 or r.shape != w.shape or r.size == 0:
             raise ConfigError("play_thresholds_kpa and play_weights must be non-empty and of equal length")
         if np.any(r < 0) or np.any(w <= 0):
             raise ConfigError("play thresholds must be >= 0 and play weights > 0")
         if not 2.0 * float(w @ r) / float(w.sum()) < P_MAX_KPA:
             raise ConfigError("play thresholds too wide for the 0-75 kPa range (need 2*sum(w*r)/sum(w) < 75)")
-        c = np.asarray(self.creep_weights, dtype=float)
-        tau = np.asarray(self.creep_tau_s, dtype=float)
+        c = _real_tuple(self, "creep_weights")
+        tau = _real_tuple(self, "creep_tau_s")
         if c.shape != tau.shape or np.any(c < 0) or c.sum() >= 1.0 or np.any(tau <= 0):
             raise ConfigError("creep weights must be >= 0 with sum < 1, one time constant > 0 per weight")
         if not (self.theta75_deg > 0 and 0.0 <= self.beta <= 1.0):
@@ -157,6 +231,9 @@ class SensorConfig:
     adc_noise_v: float = _param(15e-6, "SPEC range 10-30 uV rms (assumed)")
 
     def __post_init__(self) -> None:
+        _check_reals(self, [f.name for f in fields(self) if f.name != "adc_bits"])
+        if not (is_int(self.adc_bits) or (is_real(self.adc_bits) and math.isfinite(self.adc_bits))):
+            raise ConfigError(f"SensorConfig.adc_bits must be an integer, got {self.adc_bits!r}")
         ok = (
             self.r0_ohm > 0
             and self.strain_per_rad > 0
@@ -170,7 +247,7 @@ class SensorConfig:
             and self.supply_v > 0
             and self.series_ohm > 0
             and int(self.adc_bits) == self.adc_bits
-            and self.adc_bits >= 1
+            and 1 <= self.adc_bits <= MAX_ADC_BITS
             and self.adc_max_v > self.adc_min_v
             and self.adc_noise_v >= 0
         )
@@ -190,6 +267,7 @@ class CameraConfig:
     noise_deg: float = _param(0.7, "SPEC range 0.5-1 deg (assumed)")
 
     def __post_init__(self) -> None:
+        _check_reals(self, ("noise_deg",))
         if not self.noise_deg >= 0:
             raise ConfigError(f"camera noise_deg must be >= 0, got {self.noise_deg}")
 
@@ -206,8 +284,16 @@ class PneuNetConfig:
     camera: CameraConfig = field(default_factory=CameraConfig, metadata={"source": "nested"})
 
     def __post_init__(self) -> None:
-        if not (self.sample_rate_hz > 0 and int(self.substeps) == self.substeps and self.substeps >= 1):
-            raise ConfigError("need sample_rate_hz > 0 and an integer substeps >= 1")
+        for name, cls in (("regulator", RegulatorConfig), ("actuator", ActuatorConfig), ("sensor", SensorConfig),
+                          ("camera", CameraConfig)):
+            if not isinstance(getattr(self, name), cls):
+                raise ConfigError(f"PneuNetConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
+        _check_reals(self, ("sample_rate_hz",))
+        if not (is_int(self.substeps) or (is_real(self.substeps) and math.isfinite(self.substeps))):
+            raise ConfigError(f"PneuNetConfig.substeps must be an integer, got {self.substeps!r}")
+        if not (self.sample_rate_hz > 0 and int(self.substeps) == self.substeps
+                and 1 <= self.substeps <= MAX_SUBSTEPS):
+            raise ConfigError(f"need sample_rate_hz > 0 and an integer substeps in 1 … {MAX_SUBSTEPS}")
         d = self.regulator.dead_time_s / self.substep_s
         if abs(d - round(d)) > 1e-6:
             raise ConfigError(
@@ -245,6 +331,8 @@ def parameter_sources(config: object) -> dict[str, str]:
     Returns:
         ``{"regulator.tau_s": "...", ...}`` for every leaf parameter.
     """
+    if not is_dataclass(config):
+        raise ConfigError(f"parameter_sources needs a config dataclass (e.g. PneuNetConfig()), got {config!r}")
     out: dict[str, str] = {}
     for f in fields(config):  # type: ignore[arg-type]
         value = getattr(config, f.name)
@@ -481,9 +569,9 @@ class Run:
 def _as_generator(seed: int | np.random.Generator) -> np.random.Generator:
     if isinstance(seed, np.random.Generator):
         return seed
-    if isinstance(seed, (int, np.integer)) and not isinstance(seed, bool):
+    if is_int(seed) and 0 <= int(seed) <= MAX_SEED:
         return np.random.default_rng(int(seed))
-    raise ConfigError(f"seed must be an int or a numpy Generator, got {type(seed).__name__}")
+    raise ConfigError(f"seed must be an integer in 0 … 2**63 - 1 or a numpy Generator, got {seed!r}")
 
 
 def validate_pressure(p_kpa: np.ndarray, name: str = "nominal_pressure_kpa", min_len: int = 3) -> np.ndarray:
@@ -492,7 +580,9 @@ def validate_pressure(p_kpa: np.ndarray, name: str = "nominal_pressure_kpa", min
     Raises:
         ShapeError, NonFiniteError, OutOfDomainError, InsufficientDataError.
     """
-    p = np.asarray(p_kpa, dtype=float)
+    if not (is_int(min_len) and min_len >= 0):
+        raise ConfigError(f"min_len must be an integer >= 0, got {min_len!r}")
+    p = real_array(p_kpa, name)
     if p.ndim != 1:
         raise ShapeError(f"{name} must be 1-D of shape (T,), got shape {p.shape}")
     if not np.all(np.isfinite(p)):
@@ -536,11 +626,15 @@ def run(
         ShapeError, NonFiniteError, OutOfDomainError, InsufficientDataError, ConfigError.
     """
     cfg = PneuNetConfig() if config is None else config
+    if not isinstance(cfg, PneuNetConfig):
+        raise ConfigError(f"config must be a PneuNetConfig (or None for the default rig), got {config!r}")
     u = validate_pressure(nominal_pressure_kpa)
+    offset_kpa = real_scalar(offset_kpa, "offset_kpa")
     if not math.isfinite(offset_kpa):
         raise NonFiniteError(f"offset_kpa must be finite, got {offset_kpa}")
-    if not (math.isfinite(input_noise_frac) and input_noise_frac >= 0):
-        raise ConfigError(f"input_noise_frac must be finite and >= 0, got {input_noise_frac}")
+    input_noise_frac = real_scalar(input_noise_frac, "input_noise_frac", ConfigError)
+    if not (math.isfinite(input_noise_frac) and 0 <= input_noise_frac <= 1):
+        raise ConfigError(f"input_noise_frac must be a relative noise in [0, 1], got {input_noise_frac}")
     validate_pressure(u + offset_kpa, name="nominal_pressure_kpa + offset_kpa")
     rng = _as_generator(seed)
     n_t = u.size

@@ -26,7 +26,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from bayesense.errors import ConfigError, InsufficientDataError, NonFiniteError, ShapeError
-from bayesense.sim.pneunet import P_MAX_KPA, PneuNetConfig, Run, run
+from bayesense.sim.pneunet import P_MAX_KPA, PneuNetConfig, Run, _as_generator, check_seed, real_array, run
 
 __all__ = [
     "EPOCH_SAMPLES",
@@ -62,7 +62,7 @@ TEST_OFFSETS: dict[str, float] = {"test1": 0.0, "test2": 0.0, "test3": 5.0}
 
 
 def _rng(seed: int | np.random.Generator) -> np.random.Generator:
-    return seed if isinstance(seed, np.random.Generator) else np.random.default_rng(seed)
+    return _as_generator(seed)  # an integer in 0 … 2**63 - 1 or a Generator (None would draw fresh entropy)
 
 
 def _periodic_block() -> np.ndarray:
@@ -131,6 +131,7 @@ def collect_training_data(
     if isinstance(seed, np.random.Generator):
         rng_inputs, rng_rig = seed.spawn(2)
     else:
+        seed = check_seed(seed)
         rng_inputs, rng_rig = (np.random.default_rng(s) for s in np.random.SeedSequence(seed).spawn(2))
     train_u, valid_u = training_inputs(rng_inputs)
     rec = run(np.concatenate([train_u, valid_u]), seed=rng_rig, config=config)
@@ -168,7 +169,7 @@ test_signals.__test__ = False  # type: ignore[attr-defined]  # not a pytest test
 def run_test_signal(name: str, seed: int | np.random.Generator, config: PneuNetConfig | None = None) -> Run:
     """Run the rig on test signal ``name`` with its hidden offset from :data:`TEST_OFFSETS`."""
     signals = test_signals()
-    if name not in signals:
+    if not isinstance(name, str) or name not in signals:
         raise ConfigError(f"unknown test signal {name!r}; expected one of {sorted(signals)}")
     return run(signals[name], TEST_OFFSETS[name], seed=seed, config=config)
 
@@ -187,8 +188,8 @@ def nrmse(x_est: np.ndarray, x_ref: np.ndarray) -> np.ndarray | float:
         ShapeError: shapes differ or are 0-D. NonFiniteError: NaN/inf.
         InsufficientDataError: fewer than 2 samples, or the reference has zero range.
     """
-    est = np.asarray(x_est, dtype=float)
-    ref = np.asarray(x_ref, dtype=float)
+    est = real_array(x_est, "x_est")
+    ref = real_array(x_ref, "x_ref")
     if est.shape != ref.shape or est.ndim == 0:
         raise ShapeError(f"x_est {est.shape} and x_ref {ref.shape} must have the same shape (*batch, T)")
     if not (np.all(np.isfinite(est)) and np.all(np.isfinite(ref))):
