@@ -149,13 +149,6 @@ class ViscosityEstimator:
                         self._last_select_ms, prepare_ms)
 
 
-def _scalar(v, name: str) -> float:
-    """A step's value as a float (the slow path of :meth:`SoftRobotEstimator.step`; a float skips it)."""
-    from .sim.pneunet import real_scalar
-
-    return real_scalar(v, name)
-
-
 class SoftRobotEstimator:
     """Streaming bending-angle estimation for the PneuNet actuator, one call per 25 Hz sample.
 
@@ -169,7 +162,7 @@ class SoftRobotEstimator:
     def __init__(self, method: str = "gpr-ekf", models=None, seed: int = 0):
         from .errors import ConfigError
         from .experiments import softrobot as S
-        from .sim.pneunet import check_seed
+        from .sim.pneunet import check_seed, real_scalar
 
         if not isinstance(method, str) or method not in S.METHODS:  # options first: loading may train
             raise ConfigError(f"unknown method {method!r}; choose from {', '.join(S.METHODS)}")
@@ -178,6 +171,7 @@ class SoftRobotEstimator:
         self.method = method
         self._stream = S.make_estimator(method, self.models, seed=seed).stream()
         self._range = self.models.pressure_range_kpa
+        self._to_float = real_scalar  # the slow path of step (a Python float skips it)
         self.step_count = 0
 
     def step(self, pressure_kpa: float, sensor_v: float) -> Estimate:
@@ -190,8 +184,8 @@ class SoftRobotEstimator:
                 outside the models' trained range. ShapeError: an array that is not a single value.
             NonFiniteError: NaN/inf.
         """
-        u = pressure_kpa if type(pressure_kpa) is float else _scalar(pressure_kpa, "pressure_kpa")
-        y = sensor_v if type(sensor_v) is float else _scalar(sensor_v, "sensor_v")
+        u = pressure_kpa if type(pressure_kpa) is float else self._to_float(pressure_kpa, "pressure_kpa")
+        y = sensor_v if type(sensor_v) is float else self._to_float(sensor_v, "sensor_v")
         if not (math.isfinite(u) and math.isfinite(y)):
             from .errors import NonFiniteError
 
