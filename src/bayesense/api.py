@@ -160,21 +160,37 @@ class SoftRobotEstimator:
     """
 
     def __init__(self, method: str = "gpr-ekf", models=None, seed: int = 0):
+        from .errors import ConfigError
         from .experiments import softrobot as S
+        from .sim.pneunet import check_seed, real_scalar
 
+        if not isinstance(method, str) or method not in S.METHODS:  # options first: loading may train
+            raise ConfigError(f"unknown method {method!r}; choose from {', '.join(S.METHODS)}")
+        seed = check_seed(seed)
         self.models = models if isinstance(models, S.SoftRobotModels) else S.load_models(models)
         self.method = method
         self._stream = S.make_estimator(method, self.models, seed=seed).stream()
+        self._range = self.models.pressure_range_kpa
+        self._to_float = real_scalar  # the slow path of step (a Python float skips it)
         self.step_count = 0
 
     def step(self, pressure_kpa: float, sensor_v: float) -> Estimate:
-        """Consume the nominal pressure u_t [kPa] and sensor voltage y_t [V]; return the angle estimate [deg]."""
-        u, y = float(pressure_kpa), float(sensor_v)
+        """Consume the nominal pressure u_t [kPa] and sensor voltage y_t [V]; return the angle estimate [deg].
+
+        Both are checked before the filter moves: a refused step leaves the estimator as it was.
+
+        Raises:
+            OutOfDomainError: not a real number (None, a string, a bool, complex), or a pressure
+                outside the models' trained range. ShapeError: an array that is not a single value.
+            NonFiniteError: NaN/inf.
+        """
+        u = pressure_kpa if type(pressure_kpa) is float else self._to_float(pressure_kpa, "pressure_kpa")
+        y = sensor_v if type(sensor_v) is float else self._to_float(sensor_v, "sensor_v")
         if not (math.isfinite(u) and math.isfinite(y)):
             from .errors import NonFiniteError
 
             raise NonFiniteError(f"pressure and sensor must be finite; got pressure={u}, sensor={y}")
-        lo, hi = self.models.pressure_range_kpa
+        lo, hi = self._range
         if not lo <= u <= hi:
             from .errors import OutOfDomainError
 
