@@ -11,7 +11,8 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import NonFiniteError, NotPSDError, NumericalWarning, ShapeError
+from .checks import is_int
+from .errors import ConfigError, NonFiniteError, NotPSDError, NumericalWarning, ShapeError
 
 DEFAULT_DTYPE = torch.float64
 
@@ -38,6 +39,13 @@ def check_finite(x: torch.Tensor, name: str = "array") -> torch.Tensor:
             "finite values are required"
         )
     return x
+
+
+def check_generator(generator) -> torch.Generator:
+    """Raise :class:`ConfigError` unless ``generator`` is a ``torch.Generator`` (randomness is explicit)."""
+    if not isinstance(generator, torch.Generator):
+        raise ConfigError(f"generator must be a torch.Generator (randomness is explicit), got {type(generator).__name__}")
+    return generator
 
 
 def symmetrize(A: torch.Tensor) -> torch.Tensor:
@@ -74,7 +82,11 @@ def cholesky(
     Returns:
         ``L`` ``(*batch, n, n)`` lower-triangular, or ``(L, CholeskyInfo)`` when ``return_info``.
     """
-    L, info = torch.linalg.cholesky_ex(A)
+    try:
+        L, info = torch.linalg.cholesky_ex(A)
+    except (RuntimeError, TypeError) as exc:  # not a tensor, not square, not floating point
+        raise ShapeError(f"{name} must be a floating-point tensor (*batch, n, n); got "
+                         f"{type(A).__name__} {tuple(getattr(A, 'shape', ()))}: {exc}") from exc
     if not bool((info != 0).any()):
         return (L, CholeskyInfo(0.0, 0)) if return_info else L
     if not bool(torch.isfinite(A).all()):
@@ -122,10 +134,14 @@ def check_psd(cov: torch.Tensor, *, name: str = "covariance", tol: float = 1e-9)
 
     Singular covariances (e.g. a zero block for a known action) are accepted.
     """
+    if not isinstance(cov, torch.Tensor):
+        raise ShapeError(f"{name} must be a torch tensor (*batch, n, n); got {type(cov).__name__}")
+    if cov.dim() < 2 or cov.shape[-1] != cov.shape[-2]:
+        raise ShapeError(f"{name} must be square in its last two dims, got shape {tuple(cov.shape)}")
+    if cov.numel() == 0:
+        raise ShapeError(f"{name} is empty (shape {tuple(cov.shape)}); expected at least a 1x1 covariance")
     check_finite(cov, name)
     given, cov = cov, cov.detach()  # a check, not part of any autograd graph
-    if cov.shape[-1] != cov.shape[-2]:
-        raise ShapeError(f"{name} must be square in its last two dims, got shape {tuple(cov.shape)}")
     scale = cov.diagonal(dim1=-2, dim2=-1).abs().amax().clamp_min(1.0)
     asym = (cov - cov.transpose(-1, -2)).abs().amax()
     if float(asym) > 1e-8 * float(scale):
@@ -164,14 +180,27 @@ class Gaussian:
     cov: torch.Tensor
 
     def __post_init__(self):
-        if self.mean.dim() < 1 or self.cov.dim() < 2:
+        # shape/dtype checks only (they run on every filter step); values: Gaussian.create, the filters' entry
+        m, c = self.mean, self.cov
+        if not (isinstance(m, torch.Tensor) and isinstance(c, torch.Tensor)):
+            raise ShapeError(f"Gaussian needs torch tensors for mean and cov; got {type(m).__name__} and "
+                             f"{type(c).__name__} (use Gaussian.create for numpy arrays or lists)")
+        if m.dim() < 1 or c.dim() < 2:
             raise ShapeError(
-                f"Gaussian needs mean (*batch, D) and cov (*batch, D, D); got {tuple(self.mean.shape)}, "
-                f"{tuple(self.cov.shape)}"
+                f"Gaussian needs mean (*batch, D) and cov (*batch, D, D); got {tuple(m.shape)}, "
+                f"{tuple(c.shape)}"
             )
-        D = self.mean.shape[-1]
-        if self.cov.shape[-2:] != (D, D):
-            raise ShapeError(f"cov must end in ({D}, {D}) to match mean; got {tuple(self.cov.shape)}")
+        D = m.shape[-1]
+        if c.shape[-2:] != (D, D):
+            raise ShapeError(f"cov must end in ({D}, {D}) to match mean; got {tuple(c.shape)}")
+        if m.dtype != c.dtype or not m.is_floating_point():
+            raise ShapeError(f"Gaussian mean and cov must share one floating-point dtype; got {m.dtype} and {c.dtype}")
+        if m.shape[:-1] != c.shape[:-2]:
+            try:
+                torch.broadcast_shapes(m.shape[:-1], c.shape[:-2])
+            except RuntimeError:
+                raise ShapeError(f"Gaussian mean batch shape {tuple(m.shape[:-1])} and cov batch shape "
+                                 f"{tuple(c.shape[:-2])} do not broadcast") from None
 
     @classmethod
     def create(cls, mean, cov, dtype: torch.dtype = DEFAULT_DTYPE, validate: bool = True) -> Gaussian:
@@ -185,6 +214,8 @@ class Gaussian:
         elif c.dim() == 1 and m.shape[-1] == c.shape[-1] and m.dim() == 1:
             c = torch.diag(c)
         g = cls(m, c)
+        if g.dim == 0:
+            raise ShapeError(f"Gaussian needs at least one dimension; got mean {tuple(m.shape)}")
         if validate:
             check_finite(m, "mean")
             check_psd(c, name="cov")
@@ -205,6 +236,11 @@ class Gaussian:
 
     def log_prob(self, x: torch.Tensor) -> torch.Tensor:
         """log N(x | mean, cov) for ``x`` ``(*batch, D)`` -> ``(*batch,)``."""
+        if not isinstance(x, torch.Tensor):
+            x = as_tensor(x, self.mean.dtype, "x")
+        check_finite(x, "x")
+        if x.shape[-1:] != (self.dim,):
+            raise ShapeError(f"x must end in D={self.dim} to match the Gaussian; got shape {tuple(x.shape)}")
         L = cholesky(self.cov, name="Gaussian covariance")
         r = (x - self.mean).unsqueeze(-1)
         w = torch.linalg.solve_triangular(L, r, upper=False).squeeze(-1)
@@ -214,6 +250,9 @@ class Gaussian:
 
     def sample(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """``n`` samples ``(n, *batch, D)`` using the given generator (positive semi-definite cov ok)."""
+        if not is_int(n) or n < 0:
+            raise ConfigError(f"the number of samples n must be an integer >= 0, got {n!r}")
+        check_generator(generator)
         L = cholesky(self.cov + 0.0, name="Gaussian covariance", warn=False) if self._pd() else self._psd_sqrt()
         eps = torch.randn((n, *self.mean.shape), generator=generator, dtype=self.mean.dtype)
         return self.mean + (L @ eps.unsqueeze(-1)).squeeze(-1)

@@ -75,6 +75,8 @@ def write_bundle(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta
 
     if not isinstance(meta, dict) or "format" not in meta or "format_version" not in meta:
         raise ConfigError("bundle metadata must be a dict holding 'format' and 'format_version'")
+    if not isinstance(path, str | os.PathLike):
+        raise OutputPathError(f"a model path must be a str or os.PathLike, got {type(path).__name__}")
     path = Path(path)
     clean = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     meta = {k: v for k, v in meta.items() if k not in (CHECKSUM_KEY, META_CHECKSUM_KEY)}
@@ -131,6 +133,8 @@ def read_bundle(
     """
     from safetensors import safe_open
 
+    if not isinstance(path, str | os.PathLike):
+        raise ModelFileError(f"a model path must be a str or os.PathLike, got {type(path).__name__}")
     path = Path(path)
     if not path.exists():
         raise ModelFileError(f"model file {path} does not exist")
@@ -156,7 +160,7 @@ def read_bundle(
     if fmt != expected_format:
         raise ModelFileError(f"{path} holds a '{fmt}' model, expected '{expected_format}'")
     ver = meta.get("format_version")
-    if not isinstance(ver, int) or ver < 1 or ver > max_version:
+    if not isinstance(ver, int) or isinstance(ver, bool) or ver < 1 or ver > max_version:
         raise ModelFileError(f"{path} has format version {ver!r}; this bayesense reads versions 1..{max_version}")
     meta_digest = meta.get(META_CHECKSUM_KEY)  # files written before the header was checksummed have none
     if meta_digest is not None and meta_digest != meta_sha256(meta):

@@ -6,6 +6,7 @@ from typing import NamedTuple
 
 import torch
 
+from ..checks import is_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import DEFAULT_DTYPE, as_tensor, check_finite
 
@@ -32,6 +33,45 @@ class PreparedSequence(NamedTuple):
 def check_missing_policy(missing: str) -> None:
     if missing not in MISSING_POLICIES:
         raise ConfigError(f"missing must be one of {MISSING_POLICIES}, got {missing!r}")
+
+
+def check_inputs_fit(model, k: int | None) -> None:
+    """Let each conditional that can say so (``check_inputs(k)``) refuse inputs of ``k`` components
+    (``None``: no inputs) once, up front, instead of failing inside a model function."""
+    for cond in (model.transition, model.observation):
+        chk = getattr(cond, "check_inputs", None)
+        if callable(chk):
+            chk(k)
+
+
+def check_model_dtype(model, dtype: torch.dtype, what: str) -> None:
+    """Raise :class:`ShapeError` when a conditional that states its dtype (a GP's, a constant noise's)
+    differs from the belief's ``dtype``: the model functions would fail on the mix."""
+    for part in ("transition", "observation"):
+        cond = getattr(model, part)
+        t = getattr(getattr(cond, "params", None), "support", None)
+        if t is None:
+            t = getattr(cond, "noise", None)
+        if isinstance(t, torch.Tensor) and t.dtype != dtype:
+            raise ShapeError(f"the {what} is {dtype} but the model's {part} is {t.dtype}; give the {what} in "
+                             f"{t.dtype} (e.g. Gaussian.create(mean, cov, dtype={t.dtype}))")
+
+
+def check_model_object(model) -> None:
+    """Raise :class:`ConfigError` unless ``model`` has a transition and an observation conditional."""
+    for part in ("transition", "observation"):
+        if getattr(model, part, None) is None:
+            raise ConfigError(f"model must be a StateSpaceModel with a transition and an observation; got "
+                              f"{type(model).__name__} without a {part}")
+
+
+def check_model_dims(model) -> None:
+    """Raise :class:`ConfigError` unless both conditionals have an integer ``dim >= 1``."""
+    for part in ("transition", "observation"):
+        cond = getattr(model, part)
+        if not is_int(getattr(cond, "dim", None)) or cond.dim < 1:
+            raise ConfigError(f"the model's {part} ({type(cond).__name__}) needs an integer dim >= 1, got "
+                              f"{getattr(cond, 'dim', None)!r}")
 
 
 def prepare_sequence(obs_dim: int, observations, inputs, missing: str, prior_batch: torch.Size,
@@ -76,17 +116,35 @@ def prepare_sequence(obs_dim: int, observations, inputs, missing: str, prior_bat
     return PreparedSequence(ys, us, step_observed, observed, batch)
 
 
-def check_step(inputs, y, obs_dim: int, missing: str, dtype: torch.dtype):
+def check_step(inputs, y, obs_dim: int, missing: str, dtype: torch.dtype, batch: torch.Size | None = None,
+               into: bool = False):
     """Validate one streaming step: ``(u, y, observed)``; ``observed`` is None when every y is finite.
 
-    Non-finite inputs raise; non-finite observations raise unless ``missing == "skip"``.
+    Non-finite inputs raise; non-finite observations raise unless ``missing == "skip"``. With
+    ``batch`` (the belief's batch shape) the batch dims of ``inputs`` and ``y`` must broadcast with
+    it (``into``: broadcast *to* it, as particles carry the full batch shape).
     """
     u = None if inputs is None else check_finite(as_tensor(inputs, dtype, "inputs"), "inputs")
+    if u is not None and u.dim() < 1:
+        raise ShapeError(f"inputs must have shape (*batch, k); got a scalar (shape {tuple(u.shape)})")
     observed = None
     if y is not None:
         y = as_tensor(y, dtype, "y")
         if y.dim() < 1 or y.shape[-1] != obs_dim:
             raise ShapeError(f"y must end in m={obs_dim}; got shape {tuple(y.shape)}")
+    if batch is not None:
+        for name, t in (("inputs", u), ("y", y)):
+            if t is None or t.shape[:-1] == batch:
+                continue
+            try:
+                ok = torch.broadcast_shapes(batch, t.shape[:-1])
+            except RuntimeError:
+                ok = None
+            if ok is None or (into and ok != batch):
+                raise ShapeError(f"{name} batch shape {tuple(t.shape[:-1])} does not "
+                                 f"{'broadcast to' if into else 'broadcast with'} the belief's batch shape "
+                                 f"{tuple(batch)}")
+    if y is not None:
         fin = torch.isfinite(y).all(-1)
         if not bool(fin.all()):
             if missing == "raise":

@@ -41,9 +41,17 @@ from dataclasses import dataclass
 
 import torch
 
-from ..errors import NonFiniteError, NumericalWarning, ShapeError
-from ..gaussian import Gaussian, cholesky, joseph_update, symmetrize
-from ._sequence import check_missing_policy, check_step, prepare_sequence
+from ..errors import ConfigError, NonFiniteError, NumericalWarning, ShapeError
+from ..gaussian import Gaussian, check_finite, check_psd, cholesky, joseph_update, symmetrize
+from ._sequence import (
+    check_inputs_fit,
+    check_missing_policy,
+    check_model_dims,
+    check_model_dtype,
+    check_model_object,
+    check_step,
+    prepare_sequence,
+)
 from .moments import MomentStrategy
 
 Tensor = torch.Tensor
@@ -133,6 +141,10 @@ def repair_covariance(cov: Tensor, bad: Tensor | None = None) -> Tensor:
     Args:
         cov: ``(*b, n, n)``. bad: ``(*b,)`` bool, which matrices to repair (all when ``None``).
     """
+    if not isinstance(cov, torch.Tensor) or cov.dim() < 2 or cov.shape[-1] != cov.shape[-2]:
+        raise ShapeError(f"repair_covariance needs a tensor (*b, n, n); got {type(cov).__name__} "
+                         f"{tuple(getattr(cov, 'shape', ()))}")
+    check_finite(cov, "covariance to repair")
     C = symmetrize(cov)
     evals, evecs = torch.linalg.eigh(C)
     floor = 1e3 * torch.finfo(C.dtype).eps * evals.abs().amax(-1, keepdim=True).clamp_min(
@@ -277,12 +289,36 @@ def step(belief: Gaussian, model, inputs: Tensor | None, y: Tensor | None, *,
                 bad_p | u.repaired)
 
 
-def _check_model(model, moments, prior: Gaussian | None = None) -> None:
+def _check_moments(moments) -> None:
+    parts = moments if isinstance(moments, tuple) else (moments,)
+    if len(parts) not in (1, 2) or not all(callable(m) and callable(getattr(m, "check", None)) for m in parts):
+        raise ConfigError(f"moments must be a strategy (Linearized(), Unscented(), ExactMoments()) or a pair "
+                          f"(transition strategy, observation strategy); got {moments!r}")
+
+
+def _check_prior(prior, model) -> None:
+    """The prior, once at the entry: a finite Gaussian with a PSD covariance of the model's state dim."""
+    if not isinstance(prior, Gaussian):
+        raise ConfigError(f"prior must be a bayesense.gaussian.Gaussian, got {type(prior).__name__}")
+    if prior.dim != model.state_dim:
+        raise ShapeError(f"prior has dimension {prior.dim} but the transition has dim {model.state_dim}")
+    check_model_dtype(model, prior.mean.dtype, "prior")
+    check_finite(prior.mean, "prior mean")
+    check_psd(prior.cov, name="prior covariance")
+
+
+_NO_PRIOR = object()
+
+
+def _check_model(model, moments, prior=_NO_PRIOR) -> None:
+    check_model_object(model)
+    _check_moments(moments)
     mt, mo = _pair(moments)
     mt.check(model.transition)
     mo.check(model.observation)
-    if prior is not None and prior.dim != model.state_dim:
-        raise ShapeError(f"prior has dimension {prior.dim} but the transition has dim {model.state_dim}")
+    check_model_dims(model)
+    if prior is not _NO_PRIOR:
+        _check_prior(prior, model)
 
 
 def run(prior: Gaussian, model, observations, inputs=None, *,
@@ -308,6 +344,7 @@ def run(prior: Gaussian, model, observations, inputs=None, *,
     _check_model(model, moments, prior)
     seq = prepare_sequence(model.obs_dim, observations, inputs, missing, prior.batch_shape,
                            prior.mean.dtype)
+    check_inputs_fit(model, None if seq.us is None else seq.us[0].shape[-1])
     n = prior.dim
     belief = Gaussian(prior.mean.expand(*seq.batch_shape, n), prior.cov.expand(*seq.batch_shape, n, n))
     preds_m, preds_c, filt_m, filt_c, lls, innov, icov, rep = ([] for _ in range(8))
@@ -374,14 +411,15 @@ class GaussianFilter:
 
     def reset(self, prior: Gaussian) -> None:
         """Start again from ``prior`` (time index back to 0)."""
-        if prior.dim != self.model.state_dim:
-            raise ShapeError(f"prior has dimension {prior.dim}, expected {self.model.state_dim}")
+        _check_prior(prior, self.model)
         self._belief = prior
         self.t = 0
 
     def step(self, inputs=None, y=None) -> Step:
         """Advance one step with inputs ``u_t`` ``(*b, k)`` and observation ``y_t`` ``(*b, m)`` (or ``None``)."""
-        u, y, observed = check_step(inputs, y, self.model.obs_dim, self.missing, self._belief.mean.dtype)
+        u, y, observed = check_step(inputs, y, self.model.obs_dim, self.missing, self._belief.mean.dtype,
+                                    self._belief.batch_shape)
+        check_inputs_fit(self.model, None if u is None else u.shape[-1])
         s = step(self._belief, self.model, u, y, moments=self.moments, observed=observed)
         self._belief = s.filtered
         self.t += 1

@@ -38,6 +38,7 @@ from collections.abc import Sequence
 
 import torch
 
+from ..checks import is_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import psd_solve
 from .ssm import Linearization, Moments
@@ -68,10 +69,17 @@ class GPConditional:
 
     def __init__(self, gp, state_dim: int, state_inputs: Sequence[int], input_index: Sequence[int] = (),
                  passthrough: Sequence[int] = ()):
+        if not hasattr(gp, "params") or not hasattr(gp, "fast"):
+            raise ConfigError(f"GPConditional needs a fitted bayesense.models.GP, got {type(gp).__name__}")
         self.gp = gp
         p = gp.params
         self.params = p
+        if not is_int(state_dim) or state_dim < 1:
+            raise ConfigError(f"state_dim must be an integer >= 1, got {state_dim!r}")
         self.state_dim = int(state_dim)
+        for name, idx in (("state_inputs", state_inputs), ("input_index", input_index), ("passthrough", passthrough)):
+            if isinstance(idx, str | bytes) or not all(is_int(i) for i in idx):
+                raise ConfigError(f"{name} must be a sequence of integer indices, got {idx!r}")
         self.s = [int(i) for i in state_inputs]
         self.c = [int(i) for i in input_index]
         self.p = [int(i) for i in passthrough]
@@ -79,6 +87,8 @@ class GPConditional:
         for name, idx in (("state_inputs", self.s), ("passthrough", self.p)):
             if any(not 0 <= i < n for i in idx):
                 raise ShapeError(f"{name} {idx} out of range for state_dim={n}")
+        if any(i < 0 for i in self.c):
+            raise ShapeError(f"input_index {self.c} must hold indices >= 0")
         if len(self.s) == 0 and len(self.c) == 0:
             raise ConfigError("the GP needs at least one input (state_inputs or input_index)")
         if len(self.s) + len(self.c) != p.input_dim:
@@ -101,6 +111,16 @@ class GPConditional:
         self._full = sorted(self.s) == list(range(n))
         self._noise_mask = torch.diag(torch.cat([torch.ones(self.E, dtype=dt), torch.zeros(len(self.p), dtype=dt)]))
         self._eval = gp.fast
+
+    def check_inputs(self, k: int | None) -> None:
+        """Raise :class:`ShapeError` unless per-step inputs of ``k`` components (``None``: none) hold
+        every component this conditional reads (checked once by the filters, not per step)."""
+        if not self.c:
+            return
+        if k is None:
+            raise ShapeError(f"this GP conditional reads inputs {self.c}; inputs are required")
+        if max(self.c) >= k:
+            raise ShapeError(f"this GP conditional reads input components {self.c}, but the inputs have only {k}")
 
     # --- input assembly -------------------------------------------------------------------
     def _z(self, x: Tensor, inputs: Tensor | None) -> Tensor:

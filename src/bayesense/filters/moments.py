@@ -33,6 +33,7 @@ from typing import NamedTuple, Protocol
 
 import torch
 
+from ..checks import is_real
 from ..errors import ConfigError
 from ..gaussian import Gaussian, cholesky
 from .ssm import require
@@ -116,6 +117,10 @@ class Unscented:
     kappa: float = 0.0
 
     def __post_init__(self):
+        for name in ("alpha", "beta", "kappa"):
+            v = getattr(self, name)
+            if not is_real(v) or not math.isfinite(v):
+                raise ConfigError(f"Unscented {name} must be a finite number, got {v!r}")
         if not self.alpha > 0:
             raise ConfigError(f"Unscented alpha must be > 0, got {self.alpha}")
 

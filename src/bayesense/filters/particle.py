@@ -32,10 +32,19 @@ from dataclasses import dataclass
 
 import torch
 
-from ..errors import ConfigError, NonFiniteError, NumericalWarning, ShapeError
-from ..gaussian import Gaussian
-from ._sequence import check_missing_policy, check_step, prepare_sequence
-from .resampling import Resampler, get_resampler, systematic
+from ..checks import is_int, is_real
+from ..errors import ConfigError, NonFiniteError, NumericalWarning, OutOfDomainError, ShapeError
+from ..gaussian import Gaussian, check_finite, check_generator, check_psd
+from ._sequence import (
+    check_inputs_fit,
+    check_missing_policy,
+    check_model_dims,
+    check_model_dtype,
+    check_model_object,
+    check_step,
+    prepare_sequence,
+)
+from .resampling import Resampler, get_resampler, systematic, unchecked
 from .ssm import require
 
 Tensor = torch.Tensor
@@ -54,23 +63,43 @@ class ParticleBelief:
     log_weights: Tensor
 
     def __post_init__(self):
-        if self.particles.dim() < 2 or self.log_weights.shape != self.particles.shape[:-1]:
+        # shape/dtype checks only (they run on every step); values are checked at the filters' entry
+        x, lw = self.particles, self.log_weights
+        if not (isinstance(x, torch.Tensor) and isinstance(lw, torch.Tensor)):
+            raise ShapeError(f"particles and log_weights must be torch tensors; got {type(x).__name__} and "
+                             f"{type(lw).__name__}")
+        if x.dim() < 2 or lw.shape != x.shape[:-1]:
             raise ShapeError(
-                f"particles must be (*b, N, n) and log_weights (*b, N); got {tuple(self.particles.shape)} "
-                f"and {tuple(self.log_weights.shape)}"
+                f"particles must be (*b, N, n) and log_weights (*b, N); got {tuple(x.shape)} "
+                f"and {tuple(lw.shape)}"
             )
+        if x.shape[-2] == 0 or x.shape[-1] == 0:
+            raise ShapeError(f"a particle belief needs at least one particle of dimension >= 1; got {tuple(x.shape)}")
+        if x.dtype != lw.dtype or not x.is_floating_point():
+            raise ShapeError(f"particles and log_weights must share one floating-point dtype; got {x.dtype} "
+                             f"and {lw.dtype}")
 
     @classmethod
     def uniform(cls, particles: Tensor) -> ParticleBelief:
         """Equally weighted particles ``(*b, N, n)``."""
+        if not isinstance(particles, torch.Tensor) or particles.dim() < 2 or particles.shape[-2] < 1:
+            raise ShapeError(f"particles must be a tensor (*b, N, n) with N >= 1; got {type(particles).__name__} "
+                             f"{tuple(getattr(particles, 'shape', ()))}")
+        if not particles.is_floating_point():
+            raise ShapeError(f"particles must be floating point, got {particles.dtype}")
         N = particles.shape[-2]
         return cls(particles, torch.full(particles.shape[:-1], -math.log(N), dtype=particles.dtype))
 
     @classmethod
     def from_gaussian(cls, belief: Gaussian, num_particles: int, generator: torch.Generator) -> ParticleBelief:
         """``num_particles`` equally weighted draws from a Gaussian belief ``(*b, n)``."""
-        if int(num_particles) < 1:
-            raise ConfigError(f"num_particles must be >= 1, got {num_particles}")
+        if not is_int(num_particles) or num_particles < 1:
+            raise ConfigError(f"num_particles must be an integer >= 1, got {num_particles!r}")
+        if not isinstance(belief, Gaussian):
+            raise ConfigError(f"belief must be a bayesense.gaussian.Gaussian, got {type(belief).__name__}")
+        check_generator(generator)
+        check_finite(belief.mean, "belief mean")
+        check_psd(belief.cov, name="belief covariance")
         x = belief.sample(int(num_particles), generator)  # (N, *b, n)
         return cls.uniform(torch.movedim(x, 0, -2).contiguous())
 
@@ -178,7 +207,7 @@ def _expand_to(t: Tensor | None, x: Tensor) -> Tensor | None:
 
 
 def _check_threshold(ess_threshold: float) -> None:
-    if not 0.0 <= float(ess_threshold) <= 1.0:
+    if not is_real(ess_threshold) or not 0.0 <= float(ess_threshold) <= 1.0:
         raise ConfigError(f"ess_threshold is a fraction of N in [0, 1]; got {ess_threshold}")
 
 
@@ -235,7 +264,7 @@ def pf_step(belief: ParticleBelief, model, inputs: Tensor | None, y: Tensor | No
     ess = torch.exp(-torch.logsumexp(2.0 * lw, dim=-1))  # (*b,)
     need = ess < ess_threshold * N
     if bool(need.any()):
-        idx = resample(w, generator)  # (*b, N)
+        idx = unchecked(resample)(w, generator)  # (*b, N); the weights are the filter's own, valid
         xr = torch.gather(x, -2, idx.unsqueeze(-1).expand(x.shape))
         lwr = torch.full_like(lw, -math.log(N))
         if bool(need.all()):
@@ -247,8 +276,30 @@ def pf_step(belief: ParticleBelief, model, inputs: Tensor | None, y: Tensor | No
 
 
 def _check_pf_model(model) -> None:
+    check_model_object(model)
     require(model.transition, ("sample",), "the particle filter's transition")
     require(model.observation, ("log_likelihood",), "the particle filter's observation")
+    check_model_dims(model)
+
+
+def _check_initial(initial, model) -> None:
+    """The initial particles, once at the entry: finite, of the model's state dim, with normalized log-weights."""
+    if not isinstance(initial, ParticleBelief):
+        raise ConfigError(f"initial must be a ParticleBelief (e.g. ParticleBelief.from_gaussian), got "
+                          f"{type(initial).__name__}")
+    if initial.dim != model.state_dim:
+        raise ShapeError(f"particles have dimension {initial.dim}, the transition has {model.state_dim}")
+    check_model_dtype(model, initial.particles.dtype, "particles")
+    check_finite(initial.particles, "particles")
+    lw = initial.log_weights
+    if bool(torch.isnan(lw).any()) or bool((lw == math.inf).any()):
+        raise NonFiniteError("log_weights hold NaN or +inf; expected normalized log-weights (logsumexp 0)")
+    total = torch.logsumexp(lw, dim=-1)
+    if not bool((total.abs() <= 1e-6).all()):
+        worst = float(total[(total.abs() > 1e-6) | total.isnan()].reshape(-1)[0])
+        raise OutOfDomainError(f"log_weights are not normalized: logsumexp over the particles is {worst:.3g} in "
+                               "some trial (weights summing to 0 give -inf); expected 0, i.e. weights summing to "
+                               "one (subtract torch.logsumexp(log_weights, -1, keepdim=True))")
 
 
 def pf_run(initial: ParticleBelief, model, observations, inputs=None, *, generator: torch.Generator,
@@ -272,11 +323,12 @@ def pf_run(initial: ParticleBelief, model, observations, inputs=None, *, generat
     """
     _check_pf_model(model)
     _check_threshold(ess_threshold)
+    check_generator(generator)
     resample = get_resampler(resample)
-    if initial.dim != model.state_dim:
-        raise ShapeError(f"particles have dimension {initial.dim}, the transition has {model.state_dim}")
+    _check_initial(initial, model)
     seq = prepare_sequence(model.obs_dim, observations, inputs, missing, initial.batch_shape,
                            initial.particles.dtype)
+    check_inputs_fit(model, None if seq.us is None else seq.us[0].shape[-1])
     N, n = initial.num_particles, initial.dim
     belief = ParticleBelief(initial.particles.expand(*seq.batch_shape, N, n),
                             initial.log_weights.expand(*seq.batch_shape, N))
@@ -316,8 +368,8 @@ class ParticleFilter:
         _check_pf_model(model)
         _check_threshold(ess_threshold)
         check_missing_policy(missing)
-        if initial.dim != model.state_dim:
-            raise ShapeError(f"particles have dimension {initial.dim}, the transition has {model.state_dim}")
+        check_generator(generator)
+        _check_initial(initial, model)
         self.model = model
         self.generator = generator
         self.resample = get_resampler(resample)
@@ -332,7 +384,9 @@ class ParticleFilter:
 
     def step(self, inputs=None, y=None) -> PFStep:
         """Advance one step with inputs ``(*b, k)`` and observation ``(*b, m)`` (or ``None``)."""
-        u, y, observed = check_step(inputs, y, self.model.obs_dim, self.missing, self._belief.particles.dtype)
+        u, y, observed = check_step(inputs, y, self.model.obs_dim, self.missing, self._belief.particles.dtype,
+                                    self._belief.batch_shape, into=True)
+        check_inputs_fit(self.model, None if u is None else u.shape[-1])
         s = pf_step(self._belief, self.model, u, y, generator=self.generator, resample=self.resample,
                     ess_threshold=self.ess_threshold, observed=observed)
         self._belief = s.belief

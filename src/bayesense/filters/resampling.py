@@ -20,7 +20,8 @@ from collections.abc import Callable
 
 import torch
 
-from ..errors import ConfigError
+from ..checks import is_int
+from ..errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 
 Tensor = torch.Tensor
 Resampler = Callable[[Tensor, torch.Generator], Tensor]
@@ -48,7 +49,7 @@ def _ancestors_from_counts_below(E: Tensor) -> Tensor:
     return torch.cumsum(hist[..., :N], dim=-1).clamp_max(N - 1)
 
 
-def systematic(weights: Tensor, generator: torch.Generator) -> Tensor:
+def _systematic(weights: Tensor, generator: torch.Generator) -> Tensor:
     """Systematic resampling: points ``(k + U) / N`` with one ``U ~ U[0, 1)`` per trial.
 
     Args:
@@ -64,7 +65,7 @@ def systematic(weights: Tensor, generator: torch.Generator) -> Tensor:
     return _ancestors_from_counts_below(E)
 
 
-def stratified(weights: Tensor, generator: torch.Generator) -> Tensor:
+def _stratified(weights: Tensor, generator: torch.Generator) -> Tensor:
     """Stratified resampling: points ``(k + U_k) / N`` with independent ``U_k ~ U[0, 1)``.
 
     Args:
@@ -83,7 +84,7 @@ def stratified(weights: Tensor, generator: torch.Generator) -> Tensor:
     return _ancestors_from_counts_below(ji + extra.to(torch.int64))
 
 
-def multinomial(weights: Tensor, generator: torch.Generator) -> Tensor:
+def _multinomial(weights: Tensor, generator: torch.Generator) -> Tensor:
     """Multinomial resampling: ``N`` i.i.d. ancestors with probabilities ``w``.
 
     Args:
@@ -98,16 +99,22 @@ def multinomial(weights: Tensor, generator: torch.Generator) -> Tensor:
 
 def offspring_counts(indices: Tensor, num_particles: int) -> Tensor:
     """Number of offspring of each particle ``(*b, N)`` from ancestor indices ``(*b, M)``."""
+    if not is_int(num_particles) or num_particles < 1:
+        raise ConfigError(f"num_particles must be an integer >= 1, got {num_particles!r}")
+    _check_index_tensor(indices, "indices")
+    if indices.numel() and (int(indices.min()) < 0 or int(indices.max()) >= num_particles):
+        raise OutOfDomainError(f"ancestor indices must lie in 0..{num_particles - 1}; got "
+                               f"{int(indices.min())}..{int(indices.max())}")
     counts = torch.zeros((*indices.shape[:-1], num_particles), dtype=torch.int64)
     return counts.scatter_add_(-1, indices, torch.ones_like(indices))
 
 
-def counts_to_indices(counts: Tensor) -> Tensor:
+def _counts_to_indices(counts: Tensor) -> Tensor:
     """Ancestor indices ``(*b, N)`` (sorted) from offspring counts ``(*b, N)`` that sum to ``N``."""
     return _ancestors_from_counts_below(torch.cumsum(counts, dim=-1).clamp_max(counts.shape[-1]))
 
 
-def residual(weights: Tensor, generator: torch.Generator) -> Tensor:
+def _residual(weights: Tensor, generator: torch.Generator) -> Tensor:
     """Residual resampling: ``floor(N w_i)`` copies of each, the remaining ``R`` multinomially.
 
     Args:
@@ -124,10 +131,104 @@ def residual(weights: Tensor, generator: torch.Generator) -> Tensor:
     res = (Nw - det).clamp_min(0.0)  # (*b, N) residual weights (sum R)
     has = rem > 0
     res = torch.where(has.unsqueeze(-1), res, torch.ones_like(res))  # avoid 0/0 where no draws
-    draws = multinomial(res, generator)  # (*b, N); only the first R are used
+    draws = _multinomial(res, generator)  # (*b, N); only the first R are used
     keep = torch.arange(N) < rem.unsqueeze(-1)  # (*b, N)
     extra = torch.zeros_like(draws).scatter_add_(-1, draws, keep.to(torch.int64))
-    return counts_to_indices(det.to(torch.int64) + extra)
+    return _counts_to_indices(det.to(torch.int64) + extra)
+
+
+def _check_index_tensor(t, name: str) -> None:
+    if not isinstance(t, Tensor) or t.dim() < 1 or t.dtype not in (torch.int64, torch.int32):
+        raise ShapeError(f"{name} must be an int64 tensor (*b, N); got {type(t).__name__} "
+                         f"{getattr(t, 'dtype', '')} {tuple(getattr(t, 'shape', ()))}")
+
+
+def _check_weights(weights, generator) -> None:
+    """Public resamplers' entry check (the particle filter calls the unchecked ones on its own weights)."""
+    if not isinstance(weights, Tensor) or weights.dim() < 1 or not weights.is_floating_point():
+        raise ShapeError(f"weights must be a floating-point tensor (*b, N); got {type(weights).__name__} "
+                         f"{getattr(weights, 'dtype', '')} {tuple(getattr(weights, 'shape', ()))}")
+    if weights.shape[-1] == 0:
+        raise ShapeError(f"weights hold no particles (shape {tuple(weights.shape)}); expected N >= 1")
+    if not isinstance(generator, torch.Generator):
+        raise ConfigError(f"generator must be a torch.Generator (randomness is explicit), got {type(generator).__name__}")
+    if not bool(torch.isfinite(weights).all()):
+        raise NonFiniteError("weights hold NaN/inf values; expected finite non-negative weights")
+    if bool((weights < 0).any()):
+        raise OutOfDomainError(f"weights must be non-negative; the smallest is {float(weights.min()):.3g}")
+    if not bool((weights.sum(-1) > 0).all()):
+        raise OutOfDomainError("the weights of some trial are all zero; expected at least one positive weight")
+
+
+def systematic(weights: Tensor, generator: torch.Generator) -> Tensor:
+    """Systematic resampling: points ``(k + U) / N`` with one ``U ~ U[0, 1)`` per trial.
+
+    Args:
+        weights: ``(*b, N)`` non-negative, finite, not all zero. generator: the random stream.
+
+    Returns:
+        ``(*b, N)`` int64 ancestor indices (sorted).
+    """
+    _check_weights(weights, generator)
+    return _systematic(weights, generator)
+
+
+def stratified(weights: Tensor, generator: torch.Generator) -> Tensor:
+    """Stratified resampling: points ``(k + U_k) / N`` with independent ``U_k ~ U[0, 1)``.
+
+    Args:
+        weights: ``(*b, N)`` non-negative, finite, not all zero. generator: the random stream.
+
+    Returns:
+        ``(*b, N)`` int64 ancestor indices (sorted).
+    """
+    _check_weights(weights, generator)
+    return _stratified(weights, generator)
+
+
+def multinomial(weights: Tensor, generator: torch.Generator) -> Tensor:
+    """Multinomial resampling: ``N`` i.i.d. ancestors with probabilities ``w``.
+
+    Args:
+        weights: ``(*b, N)`` non-negative, finite, not all zero. generator: the random stream.
+
+    Returns:
+        ``(*b, N)`` int64 ancestor indices (in draw order).
+    """
+    _check_weights(weights, generator)
+    return _multinomial(weights, generator)
+
+
+def residual(weights: Tensor, generator: torch.Generator) -> Tensor:
+    """Residual resampling: ``floor(N w_i)`` copies of each, the remaining ``R`` multinomially.
+
+    Args:
+        weights: ``(*b, N)`` non-negative, finite, not all zero. generator: the random stream.
+
+    Returns:
+        ``(*b, N)`` int64 ancestor indices (sorted).
+    """
+    _check_weights(weights, generator)
+    return _residual(weights, generator)
+
+
+def counts_to_indices(counts: Tensor) -> Tensor:
+    """Ancestor indices ``(*b, N)`` (sorted) from offspring counts ``(*b, N)`` that sum to ``N``."""
+    _check_index_tensor(counts, "counts")
+    N = counts.shape[-1]
+    if bool((counts < 0).any()) or not bool((counts.sum(-1) == N).all()):
+        raise OutOfDomainError(f"offspring counts must be non-negative and sum to N={N} in every trial; got sums "
+                               f"{counts.sum(-1).reshape(-1)[:5].tolist()} and minimum {int(counts.min())}")
+    return _counts_to_indices(counts)
+
+
+_UNCHECKED: dict = {systematic: _systematic, stratified: _stratified, multinomial: _multinomial,
+                    residual: _residual}
+
+
+def unchecked(scheme: Resampler) -> Resampler:
+    """The entry-check-free body of a built-in scheme (the filters' own weights are valid); else ``scheme``."""
+    return _UNCHECKED.get(scheme, scheme)
 
 
 RESAMPLERS: dict[str, Resampler] = {
@@ -144,5 +245,5 @@ def get_resampler(scheme: str | Resampler) -> Resampler:
         return scheme
     try:
         return RESAMPLERS[scheme]
-    except KeyError:
+    except (KeyError, TypeError):
         raise ConfigError(f"unknown resampling scheme {scheme!r}; expected one of {sorted(RESAMPLERS)}") from None

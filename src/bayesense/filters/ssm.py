@@ -46,6 +46,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 import torch
 
+from ..checks import is_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import DEFAULT_DTYPE, as_tensor, check_finite, check_psd, cholesky
 from ..models.moments import Moments  # (mean, cov incl. noise, cross_cov): the type our GPs return
@@ -159,6 +160,9 @@ def gaussian_log_likelihood(y: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
     Returns:
         ``(...,)``.
     """
+    if y.shape[-1:] != mean.shape[-1:] or cov.shape[-2:] != (mean.shape[-1], mean.shape[-1]):
+        raise ShapeError(f"gaussian_log_likelihood needs y (..., m), mean (..., m) and cov (..., m, m) with one m; "
+                         f"got {tuple(y.shape)}, {tuple(mean.shape)}, {tuple(cov.shape)}")
     L, info = torch.linalg.cholesky_ex(cov)
     if bool((info != 0).any()):
         L = cholesky(cov, name="observation noise covariance")
@@ -193,6 +197,8 @@ class AdditiveNoise:
         sample_fn: optional sampler ``(x, inputs, generator) -> (..., m)``; default
             ``f(x) + chol(Q) ε``.
         log_likelihood_fn: optional ``(x, inputs, y) -> (...,)``; default ``log N(y | f(x), Q)``.
+        num_inputs: optional number of input components the callables read (``k``); when given the
+            filters check the inputs against it once, up front (:meth:`check_inputs`).
     """
 
     dim: int
@@ -202,10 +208,21 @@ class AdditiveNoise:
     moments_fn: Callable[[Tensor, Tensor, Tensor | None], Moments] | None = None
     sample_fn: Callable[[Tensor, Tensor | None, torch.Generator], Tensor] | None = None
     log_likelihood_fn: Callable[[Tensor, Tensor | None, Tensor], Tensor] | None = None
+    num_inputs: int | None = None
     _noise_factor: Tensor | None = field(default=None, init=False, repr=False, compare=False)
     _noise_chol: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
+        if not is_int(self.dim) or self.dim < 1:
+            raise ConfigError(f"AdditiveNoise dim must be an integer >= 1, got {self.dim!r}")
+        for name in ("mean_fn", "jacobian_fn", "moments_fn", "sample_fn", "log_likelihood_fn"):
+            f = getattr(self, name)
+            if (f is not None or name == "mean_fn") and not callable(f):
+                raise ConfigError(f"AdditiveNoise {name} must be callable, got {type(f).__name__}")
+        if self.num_inputs is not None and (not is_int(self.num_inputs) or self.num_inputs < 0):
+            raise ConfigError(f"AdditiveNoise num_inputs must be an integer >= 0 or None, got {self.num_inputs!r}")
+        if self.noise is None:
+            raise ConfigError("AdditiveNoise needs a noise covariance (m, m) or a callable; got None")
         if not callable(self.noise):
             Q = as_tensor(self.noise, name="noise")
             if Q.shape[-2:] != (self.dim, self.dim):
@@ -216,6 +233,15 @@ class AdditiveNoise:
             L, info = torch.linalg.cholesky_ex(Q)
             if not bool(info.any()):  # PD: cache the factor and log-determinant for the likelihood
                 object.__setattr__(self, "_noise_chol", (L, 2.0 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1)))
+
+    def check_inputs(self, k: int | None) -> None:
+        """Raise :class:`ShapeError` unless inputs of ``k`` components (``None``: none) suit ``num_inputs``."""
+        if self.num_inputs is None or self.num_inputs == 0:
+            return
+        if k is None:
+            raise ShapeError(f"this conditional reads {self.num_inputs} input component(s); inputs are required")
+        if k != self.num_inputs:
+            raise ShapeError(f"this conditional reads inputs of {self.num_inputs} component(s); got inputs with {k}")
 
     def mean(self, x: Tensor, inputs: Tensor | None) -> Tensor:
         """Conditional mean ``(..., m)`` for ``x`` ``(..., n)``."""
@@ -270,8 +296,8 @@ def linear_gaussian(F, noise_cov, control_matrix=None, offset=None) -> AdditiveN
         offset: ``b`` ``(m,)`` or ``None``.
     """
     F = as_tensor(F, DEFAULT_DTYPE, "F")
-    if F.dim() != 2:
-        raise ShapeError(f"F must be a matrix (m, n); got shape {tuple(F.shape)}")
+    if F.dim() != 2 or F.numel() == 0:
+        raise ShapeError(f"F must be a non-empty matrix (m, n); got shape {tuple(F.shape)}")
     check_finite(F, "F")
     m = F.shape[0]
     G = None if control_matrix is None else check_finite(as_tensor(control_matrix, name="control_matrix"),
@@ -300,7 +326,8 @@ def linear_gaussian(F, noise_cov, control_matrix=None, offset=None) -> AdditiveN
         PFt = cov @ Ft  # (..., n, m)
         return Moments(mean_fn(mean, inputs), F @ PFt + Q, PFt)
 
-    return AdditiveNoise(m, mean_fn, Q, jacobian_fn=jac_fn, moments_fn=moments_fn)
+    return AdditiveNoise(m, mean_fn, Q, jacobian_fn=jac_fn, moments_fn=moments_fn,
+                         num_inputs=None if G is None else G.shape[1])
 
 
 @dataclass(frozen=True)

@@ -23,6 +23,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from ..checks import is_int
 from ..errors import ConfigError, InsufficientDataError, ModelFileError, NonFiniteError, ShapeError
 from ..io import read_bundle, require_tensors, write_bundle
 
@@ -151,7 +152,9 @@ def sliding_windows(u: np.ndarray, k: int, pad_value: float = 0.0) -> np.ndarray
 
     Row ``t`` is ``[u_{t-k}, ..., u_t]`` with ``u_s = pad_value`` for ``s < 0``.
     """
-    u = np.asarray(u, dtype=float)
+    if not is_int(k) or k < 0:
+        raise ConfigError(f"the window length k must be an integer >= 0, got {k!r}")
+    u = _vector(u, "u")
     padded = np.concatenate([np.full(k, pad_value), u])
     return np.lib.stride_tricks.sliding_window_view(padded, k + 1)
 

@@ -32,7 +32,8 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from ..errors import ConfigError, InsufficientDataError, ShapeError
+from ..checks import is_int, is_real
+from ..errors import ConfigError, InsufficientDataError, NonFiniteError, OutOfDomainError, ShapeError
 from ..gaussian import DEFAULT_DTYPE, as_tensor, check_finite, cholesky
 from .cloud import plan_cloud
 from .kernels import se_kernel, se_kernel_vec
@@ -62,9 +63,52 @@ class GPHyper:
 
     @classmethod
     def create(cls, lengthscale, signal_var, noise_var, mean_const=None, num_outputs: int = 1):
-        ls = as_tensor(lengthscale).reshape(-1)
-        mc = torch.zeros(num_outputs, dtype=DEFAULT_DTYPE) if mean_const is None else as_tensor(mean_const)
-        return cls(ls, as_tensor(signal_var).reshape(()), as_tensor(noise_var).reshape(()), mc.reshape(-1))
+        """Build from numbers or arrays, checked: lengthscales and signal variance > 0, noise >= 0, all finite."""
+        if not is_int(num_outputs) or num_outputs < 1:
+            raise ConfigError(f"num_outputs must be an integer >= 1, got {num_outputs!r}")
+        ls = as_tensor(lengthscale, name="lengthscale")
+        sv = as_tensor(signal_var, name="signal_var")
+        nv = as_tensor(noise_var, name="noise_var")
+        mc = torch.zeros(num_outputs, dtype=DEFAULT_DTYPE) if mean_const is None else as_tensor(mean_const, name="mean_const")
+        if ls.dim() > 1 or ls.numel() == 0 or sv.numel() != 1 or nv.numel() != 1 or mc.dim() > 1:
+            raise ShapeError(f"GPHyper needs lengthscale (D,), scalar signal_var and noise_var, mean_const (E,); got "
+                             f"{tuple(ls.shape)}, {tuple(sv.shape)}, {tuple(nv.shape)}, {tuple(mc.shape)}")
+        hyp = cls(ls.reshape(-1), sv.reshape(()), nv.reshape(()), mc.reshape(-1))
+        _check_hyper_values(hyp)
+        return hyp
+
+
+def _check_hyper_values(h: GPHyper) -> None:
+    for name in ("lengthscale", "signal_var", "noise_var", "mean_const"):
+        check_finite(getattr(h, name), name)
+    if not bool((h.lengthscale > 0).all()):
+        raise OutOfDomainError(f"lengthscales must be > 0; got {h.lengthscale.tolist()}")
+    if not float(h.signal_var) > 0:
+        raise OutOfDomainError(f"signal_var must be > 0; got {float(h.signal_var)}")
+    if not float(h.noise_var) >= 0:
+        raise OutOfDomainError(f"noise_var must be >= 0; got {float(h.noise_var)}")
+
+
+def _check_hyper_shapes(h, D: int, E: int) -> None:
+    if not isinstance(h, GPHyper):
+        raise ConfigError(f"hyperparameters must be a GPHyper (GPHyper.create), got {type(h).__name__}")
+    if h.lengthscale.shape not in ((D,), (1,)) or h.signal_var.numel() != 1 or h.noise_var.numel() != 1 or \
+            h.mean_const.shape not in ((E,), (1,), ()):
+        raise ShapeError(f"hyperparameters do not fit data with D={D} inputs and E={E} outputs: lengthscale "
+                         f"{tuple(h.lengthscale.shape)} (expected ({D},)), mean_const {tuple(h.mean_const.shape)} "
+                         f"(expected ({E},))")
+
+
+def _prepare_inducing(inducing, D: int) -> torch.Tensor:
+    if inducing is None:
+        raise ConfigError("the sparse kinds ('vfe', 'fitc') need inducing points (U, D)")
+    Zu = as_tensor(inducing, name="inducing")
+    if Zu.dim() != 2 or Zu.shape[1] != D:
+        raise ShapeError(f"inducing points must have shape (U, {D}); got {tuple(Zu.shape)}")
+    if Zu.shape[0] == 0:
+        raise InsufficientDataError("need at least one inducing point; got none")
+    check_finite(Zu, "inducing")
+    return Zu
 
 
 @dataclass(frozen=True)
@@ -169,6 +213,7 @@ def log_marginal_likelihood(X, Y, hyper: GPHyper, kind: str = "exact", inducing=
     """
     X, Y = _prepare_xy(X, Y)
     N, E = Y.shape
+    _check_hyper_shapes(hyper, X.shape[1], E)
     if kind == "exact":
         K = se_kernel(X, X, hyper.lengthscale, hyper.signal_var) + hyper.noise_var * torch.eye(N, dtype=X.dtype)
         L = cholesky(K, name="K + noise")
@@ -178,7 +223,7 @@ def log_marginal_likelihood(X, Y, hyper: GPHyper, kind: str = "exact", inducing=
         return -0.5 * (a.pow(2).sum() + E * logdet + N * E * LOG2PI)
     if kind not in ("vfe", "fitc"):
         raise ConfigError(f"unknown GP kind {kind!r}; expected one of {KINDS}")
-    Zu = as_tensor(inducing, name="inducing")
+    Zu = _prepare_inducing(inducing, X.shape[1])
     t = _sparse_terms(X, Y, Zu, hyper, kind, jitter)
     logdet = 2.0 * torch.log(t.LB.diagonal()).sum() + torch.log(t.Lam).sum()
     quad = t.Rt.pow(2).sum() - t.c.pow(2).sum()
@@ -192,6 +237,7 @@ def build_params(X, Y, hyper: GPHyper, kind: str = "exact", inducing=None, jitte
     """Condition on data: compute the shared predictive form for given hyperparameters."""
     X, Y = _prepare_xy(X, Y)
     N = X.shape[0]
+    _check_hyper_shapes(hyper, X.shape[1], Y.shape[1])
     if kind == "exact":
         K = se_kernel(X, X, hyper.lengthscale, hyper.signal_var) + hyper.noise_var * torch.eye(N, dtype=X.dtype)
         L = cholesky(K, name="K + noise")
@@ -199,7 +245,7 @@ def build_params(X, Y, hyper: GPHyper, kind: str = "exact", inducing=None, jitte
         Bmat = torch.cholesky_inverse(L)
         support = X
     elif kind in ("vfe", "fitc"):
-        Zu = as_tensor(inducing, name="inducing")
+        Zu = _prepare_inducing(inducing, X.shape[1])
         t = _sparse_terms(X, Y, Zu, hyper, kind, jitter)
         U = Zu.shape[0]
         eye = torch.eye(U, dtype=X.dtype)
@@ -229,8 +275,9 @@ def build_params(X, Y, hyper: GPHyper, kind: str = "exact", inducing=None, jitte
 def predict(params: GPParams, Z, *, include_noise: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
     """Predictive mean ``(..., E)`` and variance ``(..., E)`` at test inputs ``Z`` ``(..., D)``."""
     Z = as_tensor(Z, name="Z")
-    if Z.shape[-1] != params.input_dim:
+    if Z.dim() < 1 or Z.shape[-1] != params.input_dim:
         raise ShapeError(f"test inputs must end in D={params.input_dim}; got shape {tuple(Z.shape)}")
+    check_finite(Z, "test inputs Z")
     kz = se_kernel_vec(Z, params.support, params.lengthscale, params.signal_var)  # (..., U)
     mean = params.mean_const + kz @ params.beta
     var_f = (params.signal_var - ((kz @ params.B) * kz).sum(-1)).clamp_min(0.0)
@@ -241,8 +288,13 @@ def predict(params: GPParams, Z, *, include_noise: bool = True) -> tuple[torch.T
 def predict_with_grad(params: GPParams, z: torch.Tensor):
     """Mean ``(..., E)``, Jacobian ``(..., E, D)`` of the mean, and y-variance ``(...,)`` (analytic).
 
-    Used on hot paths (EKF linearization): no autograd.
+    Used on hot paths (EKF linearization): no autograd; ``z`` must be a tensor of the model's dtype,
+    its shape is checked, its values are not (the filters use :class:`FastPredictor`; :meth:`GP.predict_with_grad`
+    converts and checks).
     """
+    if not isinstance(z, torch.Tensor) or z.dim() < 1 or z.shape[-1] != params.input_dim:
+        raise ShapeError(f"z must be a tensor (..., D={params.input_dim}); got {type(z).__name__} "
+                         f"{tuple(getattr(z, 'shape', ()))}")
     diff = params.support - z.unsqueeze(-2)  # (..., U, D): Z_i - z
     kz = params.signal_var * torch.exp(-0.5 * (diff / params.lengthscale).pow(2).sum(-1))  # (..., U)
     mean = params.mean_const + kz @ params.beta
@@ -367,6 +419,10 @@ class GP:
 
     def __init__(self, params: GPParams, hyper: GPHyper | None = None, meta: dict | None = None,
                  report: FitReport | None = None):
+        if not isinstance(params, GPParams):
+            raise ConfigError(f"GP needs GPParams (from fit_gp, build_params or load), got {type(params).__name__}")
+        if meta is not None and not isinstance(meta, dict):
+            raise ConfigError(f"meta must be a dict (JSON-serializable), got {type(meta).__name__}")
         self.params = params
         self.hyper = hyper or GPHyper(params.lengthscale, params.signal_var, params.noise_var, params.mean_const)
         self.meta = dict(meta or {})
@@ -392,7 +448,8 @@ class GP:
         return predict(self.params, Z, include_noise=include_noise)
 
     def predict_with_grad(self, z):
-        return predict_with_grad(self.params, as_tensor(z))
+        """Mean, Jacobian and y-variance at ``z`` ``(..., D)`` (see :func:`bayesense.models.predict_with_grad`)."""
+        return predict_with_grad(self.params, check_finite(as_tensor(z, name="z"), "z"))
 
     @property
     def fast(self) -> FastPredictor:
@@ -491,11 +548,16 @@ def fit_gp(
         raise ConfigError(f"unknown GP kind {kind!r}; expected one of {KINDS}")
     if mean not in ("zero", "constant"):
         raise ConfigError(f"mean must be 'zero' or 'constant', got {mean!r}")
+    _check_fit_options(seed=seed, num_inducing=num_inducing, valid_fraction=valid_fraction, max_rounds=max_rounds,
+                       iters_per_round=iters_per_round, patience=patience, jitter=jitter,
+                       min_noise_var=min_noise_var, max_seconds=max_seconds, meta=meta, progress=progress)
     X, Y = _prepare_xy(X, Y)
     N, D = X.shape
     E = Y.shape[1]
     gen = torch.Generator().manual_seed(int(seed))
     if validation is not None:
+        if not isinstance(validation, tuple | list) or len(validation) != 2:
+            raise ShapeError(f"validation must be a pair (X_val, Y_val); got {type(validation).__name__}")
         Xv, Yv = _prepare_xy(*validation)
         if Xv.shape[1] != D or Yv.shape[1] != E:
             raise ShapeError(f"validation data must have D={D}, E={E}; got {tuple(Xv.shape)}, {tuple(Yv.shape)}")
@@ -534,6 +596,9 @@ def fit_gp(
         Zu0 = None
 
     # --- initial hyperparameters (unconstrained parametrization: logs) ---
+    if init_hyper is not None:
+        _check_hyper_shapes(init_hyper, D, E)
+        _check_hyper_values(init_hyper)
     if init_hyper is None:
         xstd = Xt.std(0).clamp_min(1e-3) if Nt > 1 else torch.ones(D, dtype=X.dtype)
         mc0 = Yt.mean(0) if mean == "constant" else torch.zeros(E, dtype=X.dtype)
@@ -637,8 +702,42 @@ def fit_gp(
     return GP(params, hyp, meta=meta, report=report)
 
 
+def _check_fit_options(*, seed, num_inducing, valid_fraction, max_rounds, iters_per_round, patience, jitter,
+                       min_noise_var, max_seconds, meta, progress) -> None:
+    if not is_int(seed):
+        raise ConfigError(f"seed must be an integer, got {seed!r}")
+    if num_inducing is not None and (not is_int(num_inducing) or num_inducing < 1):
+        raise ConfigError(f"num_inducing must be an integer >= 1 or None, got {num_inducing!r}")
+    if not is_real(valid_fraction) or not 0.0 <= valid_fraction < 1.0:
+        raise ConfigError(f"valid_fraction must be a number in [0, 1), got {valid_fraction!r}")
+    for name, v, lo in (("max_rounds", max_rounds, 0), ("iters_per_round", iters_per_round, 1),
+                        ("patience", patience, 1)):
+        if not is_int(v) or v < lo:
+            raise ConfigError(f"{name} must be an integer >= {lo}, got {v!r}")
+    for name, v in (("jitter", jitter), ("min_noise_var", min_noise_var)):
+        if not is_real(v) or not (math.isfinite(v) and v >= 0):
+            raise ConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+    if max_seconds is not None and (not is_real(max_seconds) or not max_seconds >= 0):
+        raise ConfigError(f"max_seconds must be a number >= 0 or None, got {max_seconds!r}")
+    if meta is not None and not isinstance(meta, dict):
+        raise ConfigError(f"meta must be a dict (JSON-serializable), got {type(meta).__name__}")
+    if progress is not None and not callable(progress):
+        raise ConfigError(f"progress must be a callable (phase, round, max_rounds) or None, got {type(progress).__name__}")
+
+
 def grid_inducing(bounds, shape) -> np.ndarray:
     """A full grid of pseudo-inputs over a box: ``bounds`` ``[(lo, hi), ...]`` and ``shape`` per dim."""
+    try:
+        b = np.asarray(bounds, dtype=np.float64)
+    except (TypeError, ValueError) as exc:
+        raise ShapeError(f"bounds must be a list of (lo, hi) pairs; got {bounds!r}") from exc
+    if b.ndim != 2 or b.shape[1] != 2 or b.shape[0] == 0:
+        raise ShapeError(f"bounds must be a list of (lo, hi) pairs, one per input dim; got shape {b.shape}")
+    if not np.isfinite(b).all():
+        raise NonFiniteError("bounds hold NaN/inf values; finite (lo, hi) pairs are required")
+    shape = list(shape) if not is_int(shape) else [shape]
+    if len(shape) != b.shape[0] or not all(is_int(n) and n >= 1 for n in shape):
+        raise ConfigError(f"shape must give one integer >= 1 per input dim ({b.shape[0]}); got {shape!r}")
     axes = [np.linspace(lo, hi, n) for (lo, hi), n in zip(bounds, shape, strict=True)]
     mesh = np.meshgrid(*axes, indexing="ij")
     return np.stack([m.reshape(-1) for m in mesh], axis=-1)

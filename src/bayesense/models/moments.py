@@ -34,7 +34,8 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..errors import ShapeError
+from ..checks import is_int
+from ..errors import ConfigError, ShapeError
 from ..gaussian import as_tensor, check_finite, check_psd, cholesky, symmetrize
 
 PRUNE_LOG_TOL = math.log(1e-16)  # skip support points whose known-input kernel factor is below this
@@ -62,7 +63,11 @@ def _check_inputs(D, mean, cov, validate):
     if validate:
         check_finite(mean, "input mean")
         check_psd(cov, name="input cov")
-    batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+    try:
+        batch = torch.broadcast_shapes(mean.shape[:-1], cov.shape[:-2])
+    except RuntimeError:
+        raise ShapeError(f"input mean batch shape {tuple(mean.shape[:-1])} and cov batch shape "
+                         f"{tuple(cov.shape[:-2])} do not broadcast") from None
     return mean.expand(*batch, D), cov.expand(*batch, D, D)
 
 
@@ -145,11 +150,20 @@ class PartialMoments:
         p = gp.params
         D = p.input_dim
         self.gp = gp
-        self.u_idx = list(uncertain_dims)
+        if isinstance(uncertain_dims, str | bytes) or not all(is_int(d) for d in uncertain_dims):
+            raise ConfigError(f"uncertain_dims must be a sequence of integer input dims, got {uncertain_dims!r}")
+        self.u_idx = [int(d) for d in uncertain_dims]
+        if not self.u_idx or any(not 0 <= d < D for d in self.u_idx) or len(set(self.u_idx)) != len(self.u_idx):
+            raise ShapeError(f"uncertain_dims must be distinct input dims in 0..{D - 1}, at least one; got {self.u_idx}")
         self.k_idx = [d for d in range(D) if d not in self.u_idx]
         Du = len(self.u_idx)
-        mean_u = as_tensor(mean_u, name="belief mean").reshape(Du)
-        cov_u = as_tensor(cov_u, name="belief cov").reshape(Du, Du)
+        mean_u = as_tensor(mean_u, name="belief mean")
+        cov_u = as_tensor(cov_u, name="belief cov")
+        if mean_u.numel() != Du or cov_u.numel() != Du * Du or mean_u.dim() > 1 or cov_u.dim() > 2:
+            raise ShapeError(f"with {Du} uncertain dim(s) the belief needs mean ({Du},) and cov ({Du}, {Du}); got "
+                             f"{tuple(mean_u.shape)} and {tuple(cov_u.shape)}")
+        mean_u = mean_u.reshape(Du)
+        cov_u = cov_u.reshape(Du, Du)
         check_finite(mean_u, "belief mean")
         check_psd(cov_u, name="belief cov")
         self.mean_u, self.cov_u = mean_u, cov_u
@@ -232,6 +246,8 @@ class PartialMoments:
         Dk = len(self.k_idx)
         if x.shape[-1:] != (Dk,):
             raise ShapeError(f"known inputs must end in Dk={Dk}; got {tuple(x.shape)}")
+        if not bool(torch.isfinite(x).all()):
+            check_finite(x, "known inputs")
         xt = (x - self._zc) / self.lsk  # (..., Dk)
         xt_aug = torch.cat([xt, torch.ones(*xt.shape[:-1], 1, dtype=xt.dtype)], -1)  # (..., Dk + 1)
         # (..., U) normalized kernel over known dims, exp(-|x~ - z~|^2 / 2) expanded (see __init__)

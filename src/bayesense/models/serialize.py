@@ -17,6 +17,10 @@ _TENSORS = ["support", "beta", "B", "lengthscale", "signal_var", "noise_var", "m
 
 def save(model: GP, path: str | os.PathLike) -> None:
     """Write ``model`` to ``path`` (atomic; safetensors with a JSON header, never pickle)."""
+    if not isinstance(model, GP):
+        from ..errors import ConfigError
+
+        raise ConfigError(f"save expects a bayesense.models.GP, got {type(model).__name__}")
     p = model.params
     tensors = {name: getattr(p, name) for name in _TENSORS}
     meta = {"format": GP_FORMAT, "format_version": GP_FORMAT_VERSION, "kind": p.kind, "meta": model.meta}
@@ -51,6 +55,14 @@ def load(path: str | os.PathLike, expect_experiment: str | None = None) -> GP:
         raise ModelFileError(f"{path}: tensor shapes are inconsistent; the file is corrupt")
     if not all(bool(torch.isfinite(v).all()) for v in t.values()):
         raise ModelFileError(f"{path}: the model holds NaN/inf values; the file is corrupt")
+    for name, ok, want in (("lengthscale", bool((t["lengthscale"] > 0).all()), "> 0"),
+                           ("signal_var", float(t["signal_var"]) > 0, "> 0"),
+                           ("noise_var", float(t["noise_var"]) >= 0, ">= 0")):
+        if not ok:
+            raise ModelFileError(f"{path}: the model's {name} must be {want}, got {t[name].tolist()}; the file is "
+                                 "corrupt or was not written by bayesense")
+    if not bool((t["B"] == t["B"].T).all()):
+        raise ModelFileError(f"{path}: the model's matrix B is not symmetric; the file is corrupt")
     params = GPParams(kind=kind, **t)
     user_meta = meta.get("meta") or {}
     if not isinstance(user_meta, dict):
