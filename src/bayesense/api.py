@@ -160,9 +160,9 @@ class SoftRobotEstimator:
     """
 
     def __init__(self, method: str = "gpr-ekf", models=None, seed: int = 0):
+        from .checks import check_seed, real_scalar
         from .errors import ConfigError
         from .experiments import softrobot as S
-        from .sim.pneunet import check_seed, real_scalar
 
         if not isinstance(method, str) or method not in S.METHODS:  # options first: loading may train
             raise ConfigError(f"unknown method {method!r}; choose from {', '.join(S.METHODS)}")

@@ -1,4 +1,4 @@
-"""Small type predicates and conversions the input checks share (no numerics here).
+"""Small type predicates, conversions and checks the input checks share (no numerics here).
 
 ``bool`` is an ``int`` subclass in Python and numpy's ``bool_`` converts to a number, so a check
 for "an integer" or "a number" that does not exclude them would take ``True`` as 1.
@@ -7,6 +7,10 @@ for "an integer" or "a number" that does not exclude them would take ``True`` as
 from __future__ import annotations
 
 import numpy as np
+
+from .errors import ConfigError, OutOfDomainError, ShapeError
+
+MAX_SEED = 2**63 - 1  # numpy's and torch's generators both take 0 … 2**63 - 1
 
 
 def is_int(v) -> bool:
@@ -24,3 +28,51 @@ def to_numpy(x):
     if hasattr(x, "detach") and hasattr(x, "numpy"):
         return x.detach().cpu().numpy()
     return x
+
+
+def real_array(x, name: str) -> np.ndarray:
+    """``x`` as a float64 array (no copy for one already), refusing what is not real numbers.
+
+    Strings, None, bools and complex values are refused (numpy would cast a bool to 0/1 and drop an
+    imaginary part silently); a torch tensor is detached first (a ``requires_grad`` one converts).
+
+    Raises:
+        ShapeError: not convertible to an array of real numbers.
+    """
+    x = to_numpy(x)
+    if isinstance(x, np.ndarray) and x.dtype.kind == "f":
+        return np.asarray(x, dtype=float)
+    try:
+        a = np.asarray(x)
+    except (TypeError, ValueError) as exc:  # ragged nested lists
+        raise ShapeError(f"{name} could not be read as an array of real numbers ({exc})") from exc
+    if a.dtype.kind in "iuf":
+        return a.astype(float)
+    if a.dtype.kind == "O" and not any(isinstance(v, bool | np.bool_) or not is_real(v) for v in a.ravel()):
+        return a.astype(float)
+    kinds = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "non-numeric objects"}
+    raise ShapeError(f"{name} must hold real numbers, got {kinds.get(a.dtype.kind, a.dtype)} ({a.dtype})")
+
+
+def real_scalar(v, name: str, err: type = OutOfDomainError) -> float:
+    """One real number as a float: a Python/numpy int or float, or a 0-d array/tensor of one.
+
+    Raises:
+        ShapeError: an array with dimensions. ``err``: not a real number (None, a string, a bool, complex).
+    """
+    if is_real(v):
+        return float(v)
+    v = to_numpy(v)
+    if isinstance(v, np.ndarray):
+        if v.ndim != 0:
+            raise ShapeError(f"{name} must be a single number, got an array of shape {v.shape}")
+        if v.dtype.kind in "iuf":
+            return float(v)
+    raise err(f"{name} must be a real number, got {v!r}")
+
+
+def check_seed(seed, name: str = "seed") -> int:
+    """A seed: an integer in 0 … 2**63 - 1 (numpy's and torch's generators both take it)."""
+    if not (is_int(seed) and 0 <= int(seed) <= MAX_SEED):
+        raise ConfigError(f"{name} must be an integer in 0 … 2**63 - 1, got {seed!r}")
+    return int(seed)

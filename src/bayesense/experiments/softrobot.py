@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..checks import is_int, is_real
+from ..checks import MAX_SEED, check_seed, is_int, is_real, real_array, real_scalar
 from ..errors import (
     ConfigError,
     DataFileError,
@@ -79,7 +79,7 @@ from ..models.baselines import (
     save_rnn,
 )
 from ..models.cvae import CVAE, fit_cvae, load_cvae, save_cvae
-from ..sim.pneunet import MAX_SEED, P_MAX_KPA, P_MIN_KPA, check_seed, real_array, real_scalar, run
+from ..sim.pneunet import P_MAX_KPA, P_MIN_KPA, run
 from ..sim.pneunet_data import TEST_DURATION_S, TEST_OFFSETS, nrmse, test_signals
 from .softrobot_data import Record, TrainingData, simulated_training_data
 from .softrobot_estimators import (

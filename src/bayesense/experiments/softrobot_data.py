@@ -26,9 +26,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import is_int, is_real
+from ..checks import check_seed, is_int, is_real, real_array
 from ..errors import ConfigError, DataFileError, ShapeError
-from ..sim.pneunet import Run, check_seed, real_array, run
+from ..sim.pneunet import Run, run
 from ..sim.pneunet_data import N_EPOCHS, SAMPLE_RATE_HZ, TEST_OFFSETS, collect_training_data, test_signals
 
 __all__ = [

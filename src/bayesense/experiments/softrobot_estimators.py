@@ -51,13 +51,12 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..checks import is_int, is_real
+from ..checks import check_seed, is_int, is_real, real_array
 from ..errors import ConfigError, InsufficientDataError, NonFiniteError, ShapeError
 from ..filters import GPConditional, Linearization, Linearized, StateSpaceModel, step
 from ..filters.particle import ParticleBelief, pf_step
 from ..filters.resampling import get_resampler
 from ..gaussian import Gaussian
-from ..sim.pneunet import check_seed, real_array
 
 __all__ = [
     "METHODS",

@@ -27,7 +27,7 @@ import torch
 
 from .. import __version__
 from ..active import ActionBox, InformationObjective, make_strategy
-from ..checks import is_int, is_real, to_numpy
+from ..checks import check_seed, is_int, is_real, to_numpy
 from ..errors import (
     ConfigError,
     InsufficientDataError,
@@ -802,16 +802,6 @@ def _check_model(gp: GP, where: str = "the model") -> None:
         raise ModelFileError(f"{where}: a {EXPERIMENT} sensor model maps [log10 cSt, frequency, angle] (3 inputs) to "
                              f"{N_FEATURES} features; this one has {D} inputs and {E} outputs")
     check_sensor_meta(gp, where)
-
-
-MAX_SEED = 2**63 - 1
-
-
-def check_seed(seed, name: str = "seed") -> int:
-    """A seed: an integer in 0 … 2⁶³ − 1 (numpy's and torch's generators both take it)."""
-    if not (is_int(seed) and 0 <= int(seed) <= MAX_SEED):
-        raise ConfigError(f"{name} must be an integer in 0 … 2**63 - 1, got {seed!r}")
-    return int(seed)
 
 
 def check_run_options(viscosity_cst, strategy: str = "active", steps: int = 20, prior=PRIOR):

@@ -49,7 +49,7 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 import numpy as np
 from scipy.signal import lfilter
 
-from bayesense.checks import is_int, is_real, to_numpy
+from bayesense.checks import MAX_SEED, is_int, is_real, real_array, real_scalar
 from bayesense.errors import ConfigError, InsufficientDataError, NonFiniteError, OutOfDomainError, ShapeError
 
 __all__ = [
@@ -75,57 +75,8 @@ __all__ = [
 
 P_MIN_KPA = 0.0
 P_MAX_KPA = 75.0
-MAX_SEED = 2**63 - 1
 MAX_SUBSTEPS = 1000
 MAX_ADC_BITS = 32
-
-
-def real_array(x, name: str) -> np.ndarray:
-    """``x`` as a float64 array (no copy for one already), refusing what is not real numbers.
-
-    Strings, None, bools and complex values are refused (numpy would cast a bool to 0/1 and drop an
-    imaginary part silently); a torch tensor is detached first (a ``requires_grad`` one converts).
-
-    Raises:
-        ShapeError: not convertible to an array of real numbers.
-    """
-    x = to_numpy(x)
-    if isinstance(x, np.ndarray) and x.dtype.kind == "f":
-        return np.asarray(x, dtype=float)
-    try:
-        a = np.asarray(x)
-    except (TypeError, ValueError) as exc:  # ragged nested lists
-        raise ShapeError(f"{name} could not be read as an array of real numbers ({exc})") from exc
-    if a.dtype.kind in "iuf":
-        return a.astype(float)
-    if a.dtype.kind == "O" and not any(isinstance(v, bool | np.bool_) or not is_real(v) for v in a.ravel()):
-        return a.astype(float)
-    kinds = {"b": "booleans", "c": "complex numbers", "U": "strings", "S": "bytes", "O": "non-numeric objects"}
-    raise ShapeError(f"{name} must hold real numbers, got {kinds.get(a.dtype.kind, a.dtype)} ({a.dtype})")
-
-
-def real_scalar(v, name: str, err: type = OutOfDomainError) -> float:
-    """One real number as a float: a Python/numpy int or float, or a 0-d array/tensor of one.
-
-    Raises:
-        ShapeError: an array with dimensions. ``err``: not a real number (None, a string, a bool, complex).
-    """
-    if is_real(v):
-        return float(v)
-    v = to_numpy(v)
-    if isinstance(v, np.ndarray):
-        if v.ndim != 0:
-            raise ShapeError(f"{name} must be a single number, got an array of shape {v.shape}")
-        if v.dtype.kind in "iuf":
-            return float(v)
-    raise err(f"{name} must be a real number, got {v!r}")
-
-
-def check_seed(seed, name: str = "seed") -> int:
-    """A seed: an integer in 0 … 2**63 - 1 (numpy's and torch's generators both take it)."""
-    if not (is_int(seed) and 0 <= int(seed) <= MAX_SEED):
-        raise ConfigError(f"{name} must be an integer in 0 … 2**63 - 1, got {seed!r}")
-    return int(seed)
 
 
 def _check_reals(cfg, names) -> None:

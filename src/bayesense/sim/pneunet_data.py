@@ -25,8 +25,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from bayesense.checks import check_seed, real_array
 from bayesense.errors import ConfigError, InsufficientDataError, NonFiniteError, ShapeError
-from bayesense.sim.pneunet import P_MAX_KPA, PneuNetConfig, Run, _as_generator, check_seed, real_array, run
+from bayesense.sim.pneunet import P_MAX_KPA, PneuNetConfig, Run, _as_generator, run
 
 __all__ = [
     "EPOCH_SAMPLES",
