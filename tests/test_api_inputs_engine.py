@@ -229,7 +229,8 @@ def test_streaming_step_refuses_batches_that_do_not_match_the_belief(lin):
 
 def test_a_prior_of_another_dtype_than_the_model_is_named(lin):
     p32 = Gaussian.create([0.0, 1.0], np.eye(2), dtype=torch.float32)
-    with pytest.raises(ShapeError, match="prior is torch.float32 but the model's transition is torch.float64"):
+    with pytest.raises(ShapeError, match="prior mean and covariance have dtype torch.float32 but the model.s "
+                                         "transition computes in torch.float64"):
         run(p32, lin, YS, US, moments=Linearized())
     with pytest.raises(ShapeError, match="torch.float32"):
         GaussianFilter(lin, p32, moments=Linearized())
@@ -388,7 +389,7 @@ def test_pf_streaming_refuses_batches_that_do_not_fit_the_particles(lin, pb):
 
 def test_pf_particles_of_another_dtype_than_the_model_are_named(lin, pb):
     p32 = ParticleBelief(pb.particles.float(), pb.log_weights.float())
-    with pytest.raises(ShapeError, match="particles is torch.float32"):
+    with pytest.raises(ShapeError, match="particles have dtype torch.float32"):
         pf_run(p32, lin, YS, US, generator=gen())
 
 
@@ -527,7 +528,7 @@ def test_gp_moments_refuse_batches_that_do_not_broadcast(gp):
     (np.zeros(1), np.eye(1), [0, 1], ShapeError, "belief needs mean"),
     (np.zeros(1), np.eye(2), [0], ShapeError, "belief needs mean"),
     (np.zeros(1), np.eye(1), "0", ConfigError, "sequence of integer input dims"),
-    (np.zeros(1), np.eye(1), [0.0], ConfigError, "sequence of integer input dims"),
+    (np.zeros(1), np.eye(1), [0.5], ConfigError, "sequence of integer input dims"),
 ])
 def test_partial_moments_refuse_bad_dims_and_beliefs(gp, mean, cov, dims, err, phrase):
     with pytest.raises(err, match=phrase):
@@ -640,3 +641,98 @@ def test_valid_edge_inputs_are_still_accepted(lin, prior, gp):
     assert run(prior, lin, np.zeros((5, 1)), np.zeros((5, 1)), moments=Unscented()).num_repairs == 0
     assert pf_run(ParticleBelief.from_gaussian(prior, 1, gen()), lin, YS, US, generator=gen()).means.shape == (5, 2)
     assert math.isfinite(float(gp.predict(torch.zeros(3, 2))[0].sum()))  # float32 test inputs convert
+
+
+# ------------------------------------------------------------------------------------------------
+# valid inputs a review found refused by the first version of these checks (each compared with the
+# plain form it stands for: the same result, bit for bit, or to float32 rounding)
+# ------------------------------------------------------------------------------------------------
+def _own_fn_model(dtype):
+    samp = lambda x, u, g: x + 0.1 * torch.randn(x.shape, generator=g, dtype=x.dtype)  # noqa: E731
+    ll = lambda x, u, y: -0.5 * ((y - x) / 0.05).pow(2).sum(-1)  # noqa: E731
+    return StateSpaceModel(AdditiveNoise(1, lambda x, u: x, [[0.01]], sample_fn=samp),
+                           AdditiveNoise(1, lambda x, u: x, [[0.0025]], log_likelihood_fn=ll))
+
+
+def test_a_float32_particle_filter_with_its_own_sampler_and_likelihood_runs():
+    """The AdditiveNoise noise matrices (float64) are not used when the model brings its own sample
+    and likelihood functions, so they must not force float64 particles."""
+    out = {}
+    for dt in (torch.float32, F64):
+        g = torch.Generator().manual_seed(0)
+        init = ParticleBelief.from_gaussian(Gaussian.create(torch.zeros(1), torch.eye(1), dtype=dt), 500, g)
+        out[dt] = pf_run(init, _own_fn_model(dt), torch.full((5, 1), 0.3, dtype=dt), generator=g)
+    assert out[torch.float32].means.dtype == torch.float32
+    # reference: the Kalman filter of the same linear-Gaussian model; the particle means may differ by
+    # Monte Carlo error, s.d. / sqrt(ESS) with ESS >= N / 2 = 250 (resampling at half)
+    kf = run(Gaussian.create([0.0], [[1.0]]), StateSpaceModel(linear_gaussian([[1.0]], [[0.01]]),
+                                                              linear_gaussian([[1.0]], [[0.0025]])),
+             torch.full((5, 1), 0.3, dtype=F64), moments=Linearized())
+    tol = 5.0 * (kf.filtered.cov[:, 0, 0] / 250.0).sqrt()
+    for dt in (torch.float32, F64):
+        assert ((out[dt].means[:, 0].double() - kf.filtered.mean[:, 0]).abs() < tol).all()
+
+
+@pytest.mark.parametrize("n", [100.0, np.float64(100.0), np.int64(100), torch.tensor(100), np.array(100)])
+def test_integer_valued_counts_are_counts(prior, n):
+    ref = ParticleBelief.from_gaussian(prior, 100, gen())
+    got = ParticleBelief.from_gaussian(prior, n, gen())
+    assert torch.equal(got.particles, ref.particles)
+    assert torch.equal(prior.sample(n, gen()), prior.sample(100, gen()))
+    assert torch.equal(offspring_counts(torch.zeros(1, 3, dtype=torch.long), n), offspring_counts(
+        torch.zeros(1, 3, dtype=torch.long), 100))
+
+
+def test_index_tensors_and_integral_dims_are_accepted(gp):
+    a = GPConditional(gp, 2, torch.arange(2))
+    b = GPConditional(gp, 2, [0, 1])
+    assert a.s == b.s == [0, 1]
+    pm_t = gp.partial_moments(T([0.1]), T([[0.2]]), torch.tensor([0]))
+    pm_l = gp.partial_moments(T([0.1]), T([[0.2]]), [0])
+    x = T([[0.3], [-0.5]])
+    assert torch.equal(pm_t(x).mean, pm_l(x).mean)
+    assert AdditiveNoise(2.0, lambda x, u: x, np.eye(2)).dim == 2
+
+
+def test_a_belief_with_a_batch_of_one_is_accepted_by_partial_moments(gp):
+    x = T([[0.3], [-0.5]])
+    one = gp.partial_moments(torch.zeros(1, 1, dtype=F64), 0.01 * torch.ones(1, 1, 1, dtype=F64), [0])
+    ref = gp.partial_moments(torch.zeros(1, dtype=F64), 0.01 * torch.ones(1, 1, dtype=F64), [0])
+    assert torch.equal(one(x).mean, ref(x).mean) and torch.equal(one(x).cov, ref(x).cov)
+
+
+@pytest.mark.parametrize("thr", [np.array(0.5), torch.tensor(0.5), np.float32(0.5)])
+def test_a_zero_d_ess_threshold_and_unscented_parameters_are_numbers(lin, prior, pb, thr):
+    ref = pf_run(pb, lin, YS, US, generator=gen(), ess_threshold=0.5)
+    got = pf_run(pb, lin, YS, US, generator=gen(), ess_threshold=thr)
+    assert torch.equal(got.means, ref.means)
+    ParticleFilter(lin, pb, generator=gen(), ess_threshold=thr)
+    u_ref = run(prior, lin, YS, US, moments=Unscented(alpha=0.5))
+    u_got = run(prior, lin, YS, US, moments=Unscented(alpha=torch.tensor(0.5)))
+    assert torch.equal(u_got.filtered.mean, u_ref.filtered.mean)
+    with pytest.raises(ConfigError, match="fraction of N"):
+        pf_run(pb, lin, YS, US, generator=gen(), ess_threshold=np.array(1.5))
+
+
+def test_float32_log_weights_normalized_by_the_user_are_normalized():
+    """``lw - logsumexp(lw)`` in float32 leaves a residual of a few 1e-5; that is a normalized belief."""
+    g = torch.Generator().manual_seed(3)
+    x = torch.randn(2000, 1, generator=g, dtype=torch.float32)
+    lw = 30.0 * torch.randn(2000, generator=g, dtype=torch.float32)
+    lw = lw - torch.logsumexp(lw, 0)
+    pb32 = ParticleBelief(x, lw)
+    out = pf_run(pb32, _own_fn_model(torch.float32), torch.full((3, 1), 0.3, dtype=torch.float32),
+                 generator=torch.Generator().manual_seed(0))
+    assert out.means.isfinite().all()
+    with pytest.raises(OutOfDomainError, match="not normalized"):
+        pf_run(ParticleBelief(x, lw + 0.01), _own_fn_model(torch.float32), torch.full((3, 1), 0.3, dtype=torch.float32),
+               generator=torch.Generator().manual_seed(0))
+
+
+def test_hyperparameters_and_fit_options_take_integral_and_nested_forms(data):
+    assert torch.equal(GPHyper.create([1.0], 1.0, 0.1, mean_const=[[0.5]]).mean_const, T([0.5]))
+    assert GPHyper.create([1.0], 1.0, 0.1, num_outputs=np.int64(3)).mean_const.shape == (3,)
+    X, Y = data
+    a = fit_gp(X, Y, kind="vfe", num_inducing=10, seed=1)
+    b = fit_gp(X, Y, kind="vfe", num_inducing=10.0, seed=1.0)
+    assert torch.equal(a.params.beta, b.params.beta)

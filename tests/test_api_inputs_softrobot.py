@@ -52,7 +52,7 @@ BAD_STEP = [
     (None, OutOfDomainError, "real number"), ("10", OutOfDomainError, "real number"),
     (True, OutOfDomainError, "real number"), (1 + 0j, OutOfDomainError, "real number"),
     (np.complex128(1.0), OutOfDomainError, "real number"), (np.array(["a"])[0], OutOfDomainError, "real number"),
-    (np.array([1.0]), ShapeError, "single number"), (np.array([]), ShapeError, "single number"),
+    (np.array([]), ShapeError, "single number"),
     (torch.tensor([1.0, 2.0]), ShapeError, "single number"), ([1.0], OutOfDomainError, "real number"),
     (float("nan"), NonFiniteError, "finite"), (torch.tensor(float("inf")), NonFiniteError, "finite"),
 ]
@@ -350,7 +350,7 @@ def test_denoise_labels_refuses_bad_options(kw):
 @pytest.mark.parametrize("p, off, tr, err", [
     (np.array(["a"] * 20), 0.0, (0, 75), ShapeError), (np.ones(20) + 1j, 0.0, (0, 75), ShapeError),
     (np.ones(20, bool), 0.0, (0, 75), ShapeError), (np.ones(20), "a", (0, 75), OutOfDomainError),
-    (np.ones(20), None, (0, 75), OutOfDomainError), (np.ones(20), np.ones(1), (0, 75), ShapeError),
+    (np.ones(20), None, (0, 75), OutOfDomainError), (np.ones(20), np.ones(2), (0, 75), ShapeError),
     (np.ones(20), True, (0, 75), OutOfDomainError), (np.ones(20), 0.0, (float("nan"), 75), ConfigError),
     (np.ones(20), 0.0, "ab", ConfigError), (np.ones(20), 0.0, None, ConfigError), (np.ones(20), 0.0, (0,), ConfigError),
 ])
@@ -527,3 +527,60 @@ def test_data_helpers_refuse(rec, tmp_path):
         SD.read_log(None)
     with pytest.raises(ConfigError, match="distinct"):
         SD.LogColumns(pressure="sensor_v")
+
+
+# ------------------------------------------------------------------------------------------------
+# valid inputs a review found refused by the first version of these checks (each gives what the
+# plain form it stands for gives, bit for bit)
+# ------------------------------------------------------------------------------------------------
+def test_step_takes_one_element_tensors_and_other_real_number_types(models, rec):
+    from decimal import Decimal
+    from fractions import Fraction
+
+    u, y = float(rec.pressure_kpa[5]), float(rec.sensor_v[5])
+    ref = SoftRobotEstimator("gpr-ekf", models=models)
+    want = [ref.step(u, y).mean, ref.step(12.0, y).mean, ref.step(12.5, y).mean]
+    est = SoftRobotEstimator("gpr-ekf", models=models)
+    got = [est.step(torch.tensor([u], dtype=torch.float64), torch.tensor([y], dtype=torch.float64)).mean,
+           est.step(Fraction(12), np.array([y])).mean, est.step(Decimal("12.5"), y).mean]
+    assert got == want
+
+
+def test_collections_of_any_kind_are_collections(models, rec):
+    sig = {"a": (np.linspace(0, 20, 30), 0.0)}
+    ref = S.evaluate(models, sig, ("polyfit", "gpr-ekf"), seeds=[0, 1])["results"]
+    for methods, seeds in ((np.array(["polyfit", "gpr-ekf"]), np.arange(2)), ({"polyfit": 1, "gpr-ekf": 2}.keys(), (0, 1)),
+                           (("polyfit", "gpr-ekf"), torch.arange(2))):
+        got = S.evaluate(models, sig, methods, seeds=seeds)["results"]
+        for m in ("polyfit", "gpr-ekf"):
+            assert [r.nrmse_pct for r in got[m]["a"]] == [r.nrmse_pct for r in ref[m]["a"]]
+    grid = S.CalibrationConfig(walks_kpa=np.linspace(0, 0.1, 3))
+    assert grid.walks_kpa == S.CalibrationConfig(walks_kpa=(0.0, 0.05, 0.1)).walks_kpa
+    x = rec.camera_deg
+    (xa, ia), (xb, ib) = S.denoise_labels(x, widths=np.array([1.0, 2.0])), S.denoise_labels(x, widths=(1.0, 2.0))
+    np.testing.assert_array_equal(xa, xb)
+    assert ia == ib
+    u = np.linspace(0, 20, 30)
+    np.testing.assert_array_equal(S.validate_nominal_pressure(u, 0.0, np.array([0.0, 75.0])),
+                                  S.validate_nominal_pressure(u, 0.0, (0.0, 75.0)))
+
+
+def test_configs_take_numpy_flags_integral_counts_and_no_time_cap():
+    assert S.BenchmarkConfig(figures=np.True_).figures is True
+    cfg = S.TrainConfig(num_inducing=100.0, cvae_max_seconds=math.inf, rnn_max_seconds=math.inf)
+    assert cfg.num_inducing == 100 and isinstance(cfg.num_inducing, int)
+    assert cfg.cvae_max_seconds == cfg.rnn_max_seconds == math.inf
+    with pytest.raises(ConfigError, match="seconds > 0"):
+        S.TrainConfig(cvae_max_seconds=0.0)
+
+
+def test_fractions_and_row_counts_take_zero_d_and_integral_forms(tmp_path):
+    r = PN.run(np.linspace(0, 30, 1500), 0.0, seed=1)
+    record = SD.Record(r.pressure_kpa, r.sensor_v, r.camera_deg, 0.04)
+    a = SD.split_record(record, 0.2)
+    b = SD.split_record(record, torch.tensor(0.2, dtype=torch.float64))
+    np.testing.assert_array_equal(a.valid.pressure_kpa, b.valid.pressure_kpa)
+    path = tmp_path / "log.csv"
+    SD.write_log(path, record)
+    np.testing.assert_array_equal(SD.read_log(path, rate_hz=25.0, min_rows=5.0).pressure_kpa,
+                                  SD.read_log(path, rate_hz=25.0, min_rows=5).pressure_kpa)

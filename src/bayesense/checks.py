@@ -6,6 +6,10 @@ for "an integer" or "a number" that does not exclude them would take ``True`` as
 
 from __future__ import annotations
 
+import decimal
+import math
+import numbers
+
 import numpy as np
 
 from .errors import ConfigError, OutOfDomainError, ShapeError
@@ -21,6 +25,21 @@ def is_int(v) -> bool:
 def is_real(v) -> bool:
     """A Python or numpy integer or float (maybe NaN/inf), not a bool."""
     return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool | np.bool_)
+
+
+def as_int(v) -> int | None:
+    """``v`` as an int when it is an integer value, else None: a Python or numpy integer, an
+    integral finite float (``1e3`` particles), or a 0-d array/tensor holding one; never a bool."""
+    if isinstance(v, bool | np.bool_):
+        return None
+    if isinstance(v, int | np.integer):
+        return int(v)
+    if isinstance(v, float | np.floating):
+        return int(v) if math.isfinite(v) and float(v).is_integer() else None
+    v = to_numpy(v)
+    if isinstance(v, np.ndarray) and v.ndim == 0 and v.dtype.kind in "iuf":
+        return as_int(v.item())
+    return None
 
 
 def to_numpy(x):
@@ -55,24 +74,29 @@ def real_array(x, name: str) -> np.ndarray:
 
 
 def real_scalar(v, name: str, err: type = OutOfDomainError) -> float:
-    """One real number as a float: a Python/numpy int or float, or a 0-d array/tensor of one.
+    """One real number as a float: a Python/numpy int or float, another real number type (Fraction,
+    Decimal), or an array/tensor holding exactly one (0-d or of size 1, e.g. ``torch.tensor([30.])``).
 
     Raises:
-        ShapeError: an array with dimensions. ``err``: not a real number (None, a string, a bool, complex).
+        ShapeError: an array of more than one value. ``err``: not a real number (None, a string, a
+        bool, complex).
     """
     if is_real(v):
         return float(v)
+    if isinstance(v, numbers.Real | decimal.Decimal) and not isinstance(v, bool):
+        return float(v)
     v = to_numpy(v)
     if isinstance(v, np.ndarray):
-        if v.ndim != 0:
+        if v.size != 1:
             raise ShapeError(f"{name} must be a single number, got an array of shape {v.shape}")
         if v.dtype.kind in "iuf":
-            return float(v)
+            return float(v.reshape(()))
     raise err(f"{name} must be a real number, got {v!r}")
 
 
 def check_seed(seed, name: str = "seed") -> int:
     """A seed: an integer in 0 … 2**63 - 1 (numpy's and torch's generators both take it)."""
-    if not (is_int(seed) and 0 <= int(seed) <= MAX_SEED):
+    n = as_int(seed)
+    if n is None or not 0 <= n <= MAX_SEED:
         raise ConfigError(f"{name} must be an integer in 0 … 2**63 - 1, got {seed!r}")
-    return int(seed)
+    return n

@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .checks import is_int
+from .checks import as_int
 from .errors import ConfigError, NonFiniteError, NotPSDError, NumericalWarning, ShapeError
 
 DEFAULT_DTYPE = torch.float64
@@ -250,8 +250,10 @@ class Gaussian:
 
     def sample(self, n: int, generator: torch.Generator) -> torch.Tensor:
         """``n`` samples ``(n, *batch, D)`` using the given generator (positive semi-definite cov ok)."""
-        if not is_int(n) or n < 0:
+        n_int = as_int(n)
+        if n_int is None or n_int < 0:
             raise ConfigError(f"the number of samples n must be an integer >= 0, got {n!r}")
+        n = n_int
         check_generator(generator)
         L = cholesky(self.cov + 0.0, name="Gaussian covariance", warn=False) if self._pd() else self._psd_sqrt()
         eps = torch.randn((n, *self.mean.shape), generator=generator, dtype=self.mean.dtype)

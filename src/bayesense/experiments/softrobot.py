@@ -58,7 +58,7 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..checks import MAX_SEED, check_seed, is_int, is_real, real_array, real_scalar
+from ..checks import MAX_SEED, as_int, check_seed, is_int, is_real, real_array, real_scalar, to_numpy
 from ..errors import (
     ConfigError,
     DataFileError,
@@ -222,9 +222,10 @@ def denoise_labels(camera_deg, noise_sd_deg: float | None = None,
     x = _labels(camera_deg)
     if noise_sd_deg is not None and not (is_real(noise_sd_deg) and math.isfinite(noise_sd_deg) and noise_sd_deg >= 0):
         raise ConfigError(f"noise_sd_deg must be a finite sd >= 0 deg (or None: estimated), got {noise_sd_deg!r}")
-    if (isinstance(widths, str) or not isinstance(widths, Sequence) or not widths
+    widths_in, widths = widths, _as_list(widths)
+    if (not widths
             or not all(is_real(w) and math.isfinite(w) and 0 < w <= x.size for w in widths)):
-        raise ConfigError(f"widths must be a non-empty sequence of kernel sds in (0, {x.size}] samples, got {widths!r}")
+        raise ConfigError(f"widths must be a non-empty sequence of kernel sds in (0, {x.size}] samples, got {widths_in!r}")
     sc = camera_noise_sd(x) if noise_sd_deg is None else float(noise_sd_deg)
     sure = {}
     best, best_w = None, None
@@ -328,10 +329,13 @@ class TrainConfig:
                   "cvae_patience", "rnn_window", "rnn_hidden", "rnn_max_epochs"):
             _check_int(self, n, 1)
         _check_int(self, "exact_subset", 0)
-        for n in ("cvae_lr", "cvae_max_seconds", "rnn_max_seconds"):
+        v = self.cvae_lr
+        if not (is_real(v) and math.isfinite(v) and v > 0):
+            raise ConfigError(f"TrainConfig.cvae_lr must be a finite number > 0, got {v!r}")
+        for n in ("cvae_max_seconds", "rnn_max_seconds"):  # inf: no time cap (the fits take it)
             v = getattr(self, n)
-            if not (is_real(v) and math.isfinite(v) and v > 0):
-                raise ConfigError(f"TrainConfig.{n} must be a finite number > 0, got {v!r}")
+            if not (is_real(v) and v > 0):
+                raise ConfigError(f"TrainConfig.{n} must be a number of seconds > 0 (inf: no cap), got {v!r}")
         if self.max_samples is not None:
             _check_int(self, "max_samples", MIN_TRAIN_SAMPLES)
         if not isinstance(self.dbn, DBNConfig):
@@ -356,15 +360,33 @@ class TrainConfig:
 
 def _check_int(cfg, name: str, lo: int, hi: int | None = None) -> None:
     v = getattr(cfg, name)
-    if not (is_int(v) and v >= lo and (hi is None or v <= hi)):
+    n = as_int(v)
+    if not (n is not None and n >= lo and (hi is None or n <= hi)):
         rng = f">= {lo}" if hi is None else f"in {lo} … {hi}"
         raise ConfigError(f"{type(cfg).__name__}.{name} must be an integer {rng}, got {v!r}")
+    object.__setattr__(cfg, name, n)  # an integral float (1e3) or numpy integer is stored as an int
+
+
+def _as_list(v) -> list | None:
+    """A 1-D collection as a list: a list/tuple, a 1-D numpy array or tensor, a set, dict keys or
+    another iterable; None for a string, a scalar or a multi-dimensional array."""
+    if isinstance(v, str | bytes):
+        return None
+    v = to_numpy(v)
+    if isinstance(v, np.ndarray):
+        return v.tolist() if v.ndim == 1 else None
+    try:
+        return list(v)
+    except TypeError:
+        return None
 
 
 def _check_methods(methods) -> tuple[str, ...]:
     """A non-empty sequence of distinct method names (a lone string is refused, not split into letters)."""
-    if isinstance(methods, str) or not isinstance(methods, Sequence):
+    names = _as_list(methods)
+    if names is None:
         raise ConfigError(f"methods must be a sequence of method names such as ('gpr-ekf',), got {methods!r}")
+    methods = names
     if not methods:
         raise ConfigError(f"methods is empty; name at least one of {', '.join(METHODS)}")
     for m in methods:
@@ -766,10 +788,10 @@ def validate_nominal_pressure(p, offset_kpa: float = 0.0, trained_range=(P_MIN_K
     p = real_array(p, name)
     u, _ = validate_record(p, np.zeros(np.shape(p)), min_len=MIN_SAMPLES)
     offset_kpa = real_scalar(offset_kpa, "offset_kpa")
-    if not (isinstance(trained_range, tuple | list) and len(trained_range) == 2
-            and all(is_real(v) and not math.isnan(v) for v in trained_range) and trained_range[0] <= trained_range[1]):
+    r = _as_list(trained_range)
+    if not (r is not None and len(r) == 2 and all(is_real(v) and not math.isnan(v) for v in r) and r[0] <= r[1]):
         raise ConfigError(f"trained_range must be (low, high) kPa with low <= high, got {trained_range!r}")
-    lo, hi = trained_range
+    lo, hi = r
     if u.min() < lo:
         i = int(np.argmin(u))
         raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is below the trained range {lo:g}-{hi:g} kPa "
@@ -832,8 +854,9 @@ def calibration_signals(seed: int, n: int = 12, duration_s: float = 40.0,
         ``{name: (nominal pressure (T,) kPa, offset kPa)}``.
     """
     seed = check_seed(seed)
-    if not (is_int(n) and n >= 1):
+    if as_int(n) is None or n < 1:
         raise ConfigError(f"n must be an integer >= 1, got {n!r}")
+    n = as_int(n)
     if not (is_real(duration_s) and math.isfinite(duration_s) and MIN_SAMPLES / SAMPLE_RATE_HZ <= duration_s <= 3600.0):
         raise ConfigError(f"duration_s must be from {MIN_SAMPLES / SAMPLE_RATE_HZ:g} to 3600 s, got {duration_s!r}")
     if not (is_real(max_offset_kpa) and math.isfinite(max_offset_kpa) and 0 <= max_offset_kpa <= MAX_CAL_OFFSET_KPA):
@@ -925,11 +948,12 @@ class CalibrationConfig:
         for n, lo, strict in (("walks_kpa", 0.0, False), ("noise_scales", 0.0, True), ("jitters_deg", 0.0, False),
                               ("pf_noise_scales", 0.0, True)):
             g = getattr(self, n)
-            ok = isinstance(g, tuple | list) and len(g) > 0 and all(
-                is_real(v) and math.isfinite(v) and (v > lo if strict else v >= lo) for v in g)
+            vals = _as_list(g)
+            ok = bool(vals) and all(is_real(v) and math.isfinite(v) and (v > lo if strict else v >= lo) for v in vals)
             if not ok:
                 raise ConfigError(f"CalibrationConfig.{n} must be a non-empty tuple of finite numbers "
                                   f"{'>' if strict else '>='} {lo:g}, got {g!r}")
+            object.__setattr__(self, n, tuple(vals))  # a numpy grid is stored as a tuple of floats
         _check_int(self, "runs", 1)
         v = self.duration_s
         if not (is_real(v) and math.isfinite(v) and MIN_SAMPLES / SAMPLE_RATE_HZ <= v <= 3600.0):
@@ -1095,9 +1119,10 @@ def evaluate(models: SoftRobotModels, signals: dict[str, tuple[np.ndarray, float
     for sname, sig in signals.items():
         if not (isinstance(sig, tuple | list) and len(sig) == 2):
             raise ShapeError(f"signal {sname!r} must be a pair (nominal pressure (T,) kPa, hidden offset kPa)")
-    if isinstance(seeds, str) or not isinstance(seeds, Sequence) or not seeds:
+    seed_list = _as_list(seeds)
+    if not seed_list:
         raise ConfigError(f"seeds must be a non-empty sequence of integers, got {seeds!r}")
-    seeds = [check_seed(sd) for sd in seeds]
+    seeds = [check_seed(sd) for sd in seed_list]
     if config is not None and not isinstance(config, DBNConfig):
         raise ConfigError(f"config must be a DBNConfig or None (the models' own), got {config!r}")
     adv = progress or (lambda n=1: None)
@@ -1327,8 +1352,9 @@ class BenchmarkConfig:
                 top = f"{hi:g} s (the test signals' length)" if n == "duration_s" else "3600 s"
                 raise ConfigError(f"BenchmarkConfig.{n} must be a duration from {lo:g} s to {top}, got {v!r}")
         for n in ("figures", "is_quick"):
-            if not isinstance(getattr(self, n), bool):
+            if not isinstance(getattr(self, n), bool | np.bool_):
                 raise ConfigError(f"BenchmarkConfig.{n} must be True or False, got {getattr(self, n)!r}")
+            object.__setattr__(self, n, bool(getattr(self, n)))
 
     @classmethod
     def quick(cls) -> BenchmarkConfig:

@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import check_seed, is_int, is_real, real_array
+from ..checks import as_int, check_seed, is_real, real_array, real_scalar
 from ..errors import ConfigError, DataFileError, ShapeError
 from ..sim.pneunet import Run, run
 from ..sim.pneunet_data import N_EPOCHS, SAMPLE_RATE_HZ, TEST_OFFSETS, collect_training_data, test_signals
@@ -207,6 +207,17 @@ def simulated_log(signal: str = "training", seed: int = 0, angle: str = "camera"
 # ------------------------------------------------------------------------------------------------
 # files
 # ------------------------------------------------------------------------------------------------
+def _check_valid_fraction(valid_fraction) -> float:
+    """The validation fraction as a float in (0, 0.5] (a number, or a 0-d array/tensor of one)."""
+    try:
+        f = real_scalar(valid_fraction, "valid_fraction", ConfigError)
+    except (ShapeError, ConfigError):
+        f = math.nan
+    if not (math.isfinite(f) and 0.0 < f <= 0.5):
+        raise ConfigError(f"the validation fraction must be in (0, 0.5], got {valid_fraction!r}")
+    return f
+
+
 def split_record(record: Record, valid_fraction: float = VALID_FRACTION, source: dict | None = None) -> TrainingData:
     """Train on the first samples, validate on the last ``valid_fraction`` (contiguous, in time order).
 
@@ -217,9 +228,7 @@ def split_record(record: Record, valid_fraction: float = VALID_FRACTION, source:
         ConfigError: ``valid_fraction`` outside (0, 0.5]. DataFileError: no angle labels, or too
             few samples on either side.
     """
-    f = float(valid_fraction) if is_real(valid_fraction) else math.nan
-    if not (math.isfinite(f) and 0.0 < f <= 0.5):
-        raise ConfigError(f"the validation fraction must be in (0, 0.5], got {valid_fraction!r}")
+    f = _check_valid_fraction(valid_fraction)
     if not isinstance(record, Record):
         raise ConfigError(f"record must be a Record (read_log), got {type(record).__name__}")
     where = f"{record.path}: " if record.path is not None else ""
@@ -266,8 +275,9 @@ def read_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColumns | Non
     cols = LogColumns() if columns is None else columns
     if not isinstance(cols, LogColumns):
         raise ConfigError(f"columns must be a LogColumns, got {columns!r}")
-    if not (is_int(min_rows) and min_rows >= 1):
+    if as_int(min_rows) is None or min_rows < 1:
         raise ConfigError(f"min_rows must be an integer >= 1, got {min_rows!r}")
+    min_rows = as_int(min_rows)
     if not isinstance(path, str | os.PathLike):
         raise DataFileError(f"a log is a file path (str or os.PathLike), got {type(path).__name__}: {path!r}")
     if angle not in ("required", "optional", "ignore"):
@@ -292,9 +302,7 @@ def read_training_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColu
                       valid_fraction: float = VALID_FRACTION) -> TrainingData:
     """A user's training log (:func:`read_log` with the angle column) split by :func:`split_record`."""
     cols = columns or LogColumns()
-    f = float(valid_fraction) if is_real(valid_fraction) else math.nan
-    if not (math.isfinite(f) and 0.0 < f <= 0.5):  # an option error before the file is read
-        raise ConfigError(f"the validation fraction must be in (0, 0.5], got {valid_fraction!r}")
+    f = _check_valid_fraction(valid_fraction)  # an option error before the file is read
     rec = read_log(path, rate_hz=rate_hz, columns=cols, angle="required", min_rows=MIN_TRAIN_ROWS)
     return split_record(rec, f, {"kind": "file", "path": str(path), "columns": cols.to_json(),
                                  "rate_hz": float(rate_hz)})

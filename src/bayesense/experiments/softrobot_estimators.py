@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..checks import check_seed, is_int, is_real, real_array
+from ..checks import as_int, check_seed, is_real, real_array
 from ..errors import ConfigError, InsufficientDataError, NonFiniteError, ShapeError
 from ..filters import GPConditional, Linearization, Linearized, StateSpaceModel, step
 from ..filters.particle import ParticleBelief, pf_step
@@ -609,11 +609,10 @@ class VaIPF(Estimator):
     probabilistic = True
 
     def __init__(self, actuator_cvae, sensor_cvae, config: DBNConfig, seed: int, increment: bool = True):
-        if not is_int(seed):
+        if as_int(seed) is None:
             raise ConfigError(f"vai-pf needs an integer seed (its randomness is explicit), got {seed!r}")
-        check_seed(seed, "the vai-pf seed")
+        self.seed = check_seed(seed, "the vai-pf seed")
         self.config = config
-        self.seed = int(seed)
         self.actuator_cvae = actuator_cvae
         self.sensor_cvae = sensor_cvae
         self.increment = bool(increment)

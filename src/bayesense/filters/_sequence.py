@@ -6,7 +6,7 @@ from typing import NamedTuple
 
 import torch
 
-from ..checks import is_int
+from ..checks import as_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import DEFAULT_DTYPE, as_tensor, check_finite
 
@@ -44,17 +44,20 @@ def check_inputs_fit(model, k: int | None) -> None:
             chk(k)
 
 
-def check_model_dtype(model, dtype: torch.dtype, what: str) -> None:
-    """Raise :class:`ShapeError` when a conditional that states its dtype (a GP's, a constant noise's)
-    differs from the belief's ``dtype``: the model functions would fail on the mix."""
-    for part in ("transition", "observation"):
+def check_model_dtype(model, dtype: torch.dtype, what: str, particle: bool = False) -> None:
+    """Raise :class:`ShapeError` when a conditional computes in a dtype other than the belief's
+    ``dtype`` (the model functions would fail on the mix): a GP conditional (its support points), or
+    a constant noise matrix the filter actually uses. The particle filter (``particle=True``) does
+    not use an ``AdditiveNoise``'s noise when it has its own ``sample_fn`` (transition) or
+    ``log_likelihood_fn`` (observation), so those are left to the user's functions."""
+    for part, own_fn in (("transition", "sample_fn"), ("observation", "log_likelihood_fn")):
         cond = getattr(model, part)
         t = getattr(getattr(cond, "params", None), "support", None)
-        if t is None:
+        if t is None and not (particle and getattr(cond, own_fn, None) is not None):
             t = getattr(cond, "noise", None)
         if isinstance(t, torch.Tensor) and t.dtype != dtype:
-            raise ShapeError(f"the {what} is {dtype} but the model's {part} is {t.dtype}; give the {what} in "
-                             f"{t.dtype} (e.g. Gaussian.create(mean, cov, dtype={t.dtype}))")
+            raise ShapeError(f"the {what} have dtype {dtype} but the model's {part} computes in {t.dtype}; give "
+                             f"the {what} in {t.dtype} (e.g. Gaussian.create(mean, cov, dtype={t.dtype}))")
 
 
 def check_model_object(model) -> None:
@@ -69,7 +72,8 @@ def check_model_dims(model) -> None:
     """Raise :class:`ConfigError` unless both conditionals have an integer ``dim >= 1``."""
     for part in ("transition", "observation"):
         cond = getattr(model, part)
-        if not is_int(getattr(cond, "dim", None)) or cond.dim < 1:
+        n = as_int(getattr(cond, "dim", None))
+        if n is None or n < 1:
             raise ConfigError(f"the model's {part} ({type(cond).__name__}) needs an integer dim >= 1, got "
                               f"{getattr(cond, 'dim', None)!r}")
 

@@ -302,7 +302,7 @@ def _check_prior(prior, model) -> None:
         raise ConfigError(f"prior must be a bayesense.gaussian.Gaussian, got {type(prior).__name__}")
     if prior.dim != model.state_dim:
         raise ShapeError(f"prior has dimension {prior.dim} but the transition has dim {model.state_dim}")
-    check_model_dtype(model, prior.mean.dtype, "prior")
+    check_model_dtype(model, prior.mean.dtype, "prior mean and covariance")
     check_finite(prior.mean, "prior mean")
     check_psd(prior.cov, name="prior covariance")
 

@@ -38,7 +38,7 @@ from collections.abc import Sequence
 
 import torch
 
-from ..checks import is_int
+from ..checks import as_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import psd_solve
 from .ssm import Linearization, Moments
@@ -74,13 +74,14 @@ class GPConditional:
         self.gp = gp
         p = gp.params
         self.params = p
-        if not is_int(state_dim) or state_dim < 1:
+        n = as_int(state_dim)
+        if n is None or n < 1:
             raise ConfigError(f"state_dim must be an integer >= 1, got {state_dim!r}")
-        self.state_dim = int(state_dim)
+        self.state_dim = n
         for name, idx in (("state_inputs", state_inputs), ("input_index", input_index), ("passthrough", passthrough)):
-            if isinstance(idx, str | bytes) or not all(is_int(i) for i in idx):
+            if isinstance(idx, str | bytes) or not all(as_int(i) is not None for i in idx):
                 raise ConfigError(f"{name} must be a sequence of integer indices, got {idx!r}")
-        self.s = [int(i) for i in state_inputs]
+        self.s = [as_int(i) for i in state_inputs]
         self.c = [int(i) for i in input_index]
         self.p = [int(i) for i in passthrough]
         n = self.state_dim
@@ -114,7 +115,8 @@ class GPConditional:
 
     def check_inputs(self, k: int | None) -> None:
         """Raise :class:`ShapeError` unless per-step inputs of ``k`` components (``None``: none) hold
-        every component this conditional reads (checked once by the filters, not per step)."""
+        every component this conditional reads (checked at the entry of `run` / `pf_run` and by the
+        streaming filters' `step`, which is cheap: a comparison of two ints)."""
         if not self.c:
             return
         if k is None:

@@ -33,8 +33,8 @@ from typing import NamedTuple, Protocol
 
 import torch
 
-from ..checks import is_real
-from ..errors import ConfigError
+from ..checks import real_scalar
+from ..errors import ConfigError, ShapeError
 from ..gaussian import Gaussian, cholesky
 from .ssm import require
 
@@ -119,8 +119,13 @@ class Unscented:
     def __post_init__(self):
         for name in ("alpha", "beta", "kappa"):
             v = getattr(self, name)
-            if not is_real(v) or not math.isfinite(v):
+            try:
+                f = real_scalar(v, f"Unscented {name}", ConfigError)
+            except (ShapeError, ConfigError):
+                f = math.nan
+            if not math.isfinite(f):
                 raise ConfigError(f"Unscented {name} must be a finite number, got {v!r}")
+            object.__setattr__(self, name, f)  # a 0-d array/tensor or numpy scalar is stored as a float
         if not self.alpha > 0:
             raise ConfigError(f"Unscented alpha must be > 0, got {self.alpha}")
 

@@ -32,7 +32,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..checks import is_int, is_real
+from ..checks import as_int, real_scalar
 from ..errors import ConfigError, NonFiniteError, NumericalWarning, OutOfDomainError, ShapeError
 from ..gaussian import Gaussian, check_finite, check_generator, check_psd
 from ._sequence import (
@@ -93,8 +93,10 @@ class ParticleBelief:
     @classmethod
     def from_gaussian(cls, belief: Gaussian, num_particles: int, generator: torch.Generator) -> ParticleBelief:
         """``num_particles`` equally weighted draws from a Gaussian belief ``(*b, n)``."""
-        if not is_int(num_particles) or num_particles < 1:
+        N = as_int(num_particles)
+        if N is None or N < 1:
             raise ConfigError(f"num_particles must be an integer >= 1, got {num_particles!r}")
+        num_particles = N
         if not isinstance(belief, Gaussian):
             raise ConfigError(f"belief must be a bayesense.gaussian.Gaussian, got {type(belief).__name__}")
         check_generator(generator)
@@ -206,9 +208,15 @@ def _expand_to(t: Tensor | None, x: Tensor) -> Tensor | None:
     return t.unsqueeze(-2).expand(*x.shape[:-1], t.shape[-1])
 
 
-def _check_threshold(ess_threshold: float) -> None:
-    if not is_real(ess_threshold) or not 0.0 <= float(ess_threshold) <= 1.0:
-        raise ConfigError(f"ess_threshold is a fraction of N in [0, 1]; got {ess_threshold}")
+def _check_threshold(ess_threshold: float) -> float:
+    """The threshold as a float (a number, or a 0-d array/tensor holding one), in [0, 1]."""
+    try:
+        v = real_scalar(ess_threshold, "ess_threshold", ConfigError)
+    except ShapeError as exc:
+        raise ConfigError(str(exc)) from exc
+    if not 0.0 <= v <= 1.0:  # also refuses NaN
+        raise ConfigError(f"ess_threshold is a fraction of N in [0, 1]; got {ess_threshold!r}")
+    return v
 
 
 def pf_step(belief: ParticleBelief, model, inputs: Tensor | None, y: Tensor | None, *,
@@ -289,14 +297,16 @@ def _check_initial(initial, model) -> None:
                           f"{type(initial).__name__}")
     if initial.dim != model.state_dim:
         raise ShapeError(f"particles have dimension {initial.dim}, the transition has {model.state_dim}")
-    check_model_dtype(model, initial.particles.dtype, "particles")
+    check_model_dtype(model, initial.particles.dtype, "particles", particle=True)
     check_finite(initial.particles, "particles")
     lw = initial.log_weights
     if bool(torch.isnan(lw).any()) or bool((lw == math.inf).any()):
         raise NonFiniteError("log_weights hold NaN or +inf; expected normalized log-weights (logsumexp 0)")
     total = torch.logsumexp(lw, dim=-1)
-    if not bool((total.abs() <= 1e-6).all()):
-        worst = float(total[(total.abs() > 1e-6) | total.isnan()].reshape(-1)[0])
+    # float32 weights normalized by the user (lw - logsumexp(lw)) keep a residual of a few 1e-5
+    tol = max(1e-6, 1e3 * torch.finfo(lw.dtype).eps)
+    if not bool((total.abs() <= tol).all()):
+        worst = float(total[(total.abs() > tol) | total.isnan()].reshape(-1)[0])
         raise OutOfDomainError(f"log_weights are not normalized: logsumexp over the particles is {worst:.3g} in "
                                "some trial (weights summing to 0 give -inf); expected 0, i.e. weights summing to "
                                "one (subtract torch.logsumexp(log_weights, -1, keepdim=True))")
@@ -322,7 +332,7 @@ def pf_run(initial: ParticleBelief, model, observations, inputs=None, *, generat
         :class:`PFResult`.
     """
     _check_pf_model(model)
-    _check_threshold(ess_threshold)
+    ess_threshold = _check_threshold(ess_threshold)
     check_generator(generator)
     resample = get_resampler(resample)
     _check_initial(initial, model)
@@ -366,7 +376,7 @@ class ParticleFilter:
     def __init__(self, model, initial: ParticleBelief, *, generator: torch.Generator,
                  resample: Resampler | str = systematic, ess_threshold: float = 0.5, missing: str = "raise"):
         _check_pf_model(model)
-        _check_threshold(ess_threshold)
+        ess_threshold = _check_threshold(ess_threshold)
         check_missing_policy(missing)
         check_generator(generator)
         _check_initial(initial, model)

@@ -20,7 +20,7 @@ from collections.abc import Callable
 
 import torch
 
-from ..checks import is_int
+from ..checks import as_int
 from ..errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 
 Tensor = torch.Tensor
@@ -99,8 +99,10 @@ def _multinomial(weights: Tensor, generator: torch.Generator) -> Tensor:
 
 def offspring_counts(indices: Tensor, num_particles: int) -> Tensor:
     """Number of offspring of each particle ``(*b, N)`` from ancestor indices ``(*b, M)``."""
-    if not is_int(num_particles) or num_particles < 1:
+    N = as_int(num_particles)
+    if N is None or N < 1:
         raise ConfigError(f"num_particles must be an integer >= 1, got {num_particles!r}")
+    num_particles = N
     _check_index_tensor(indices, "indices")
     if indices.numel() and (int(indices.min()) < 0 or int(indices.max()) >= num_particles):
         raise OutOfDomainError(f"ancestor indices must lie in 0..{num_particles - 1}; got "

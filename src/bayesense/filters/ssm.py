@@ -46,7 +46,7 @@ from typing import NamedTuple, Protocol, runtime_checkable
 
 import torch
 
-from ..checks import is_int
+from ..checks import as_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import DEFAULT_DTYPE, as_tensor, check_finite, check_psd, cholesky
 from ..models.moments import Moments  # (mean, cov incl. noise, cross_cov): the type our GPs return
@@ -213,13 +213,15 @@ class AdditiveNoise:
     _noise_chol: tuple | None = field(default=None, init=False, repr=False, compare=False)
 
     def __post_init__(self):
-        if not is_int(self.dim) or self.dim < 1:
+        n = as_int(self.dim)
+        if n is None or n < 1:
             raise ConfigError(f"AdditiveNoise dim must be an integer >= 1, got {self.dim!r}")
+        object.__setattr__(self, "dim", n)
         for name in ("mean_fn", "jacobian_fn", "moments_fn", "sample_fn", "log_likelihood_fn"):
             f = getattr(self, name)
             if (f is not None or name == "mean_fn") and not callable(f):
                 raise ConfigError(f"AdditiveNoise {name} must be callable, got {type(f).__name__}")
-        if self.num_inputs is not None and (not is_int(self.num_inputs) or self.num_inputs < 0):
+        if self.num_inputs is not None and (as_int(self.num_inputs) is None or self.num_inputs < 0):
             raise ConfigError(f"AdditiveNoise num_inputs must be an integer >= 0 or None, got {self.num_inputs!r}")
         if self.noise is None:
             raise ConfigError("AdditiveNoise needs a noise covariance (m, m) or a callable; got None")

@@ -32,7 +32,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from ..checks import is_int, is_real
+from ..checks import as_int, is_int, is_real
 from ..errors import ConfigError, InsufficientDataError, NonFiniteError, OutOfDomainError, ShapeError
 from ..gaussian import DEFAULT_DTYPE, as_tensor, check_finite, cholesky
 from .cloud import plan_cloud
@@ -64,13 +64,14 @@ class GPHyper:
     @classmethod
     def create(cls, lengthscale, signal_var, noise_var, mean_const=None, num_outputs: int = 1):
         """Build from numbers or arrays, checked: lengthscales and signal variance > 0, noise >= 0, all finite."""
-        if not is_int(num_outputs) or num_outputs < 1:
+        if as_int(num_outputs) is None or num_outputs < 1:
             raise ConfigError(f"num_outputs must be an integer >= 1, got {num_outputs!r}")
+        num_outputs = as_int(num_outputs)
         ls = as_tensor(lengthscale, name="lengthscale")
         sv = as_tensor(signal_var, name="signal_var")
         nv = as_tensor(noise_var, name="noise_var")
         mc = torch.zeros(num_outputs, dtype=DEFAULT_DTYPE) if mean_const is None else as_tensor(mean_const, name="mean_const")
-        if ls.dim() > 1 or ls.numel() == 0 or sv.numel() != 1 or nv.numel() != 1 or mc.dim() > 1:
+        if ls.dim() > 1 or ls.numel() == 0 or sv.numel() != 1 or nv.numel() != 1:  # mean_const is flattened, as before
             raise ShapeError(f"GPHyper needs lengthscale (D,), scalar signal_var and noise_var, mean_const (E,); got "
                              f"{tuple(ls.shape)}, {tuple(sv.shape)}, {tuple(nv.shape)}, {tuple(mc.shape)}")
         hyp = cls(ls.reshape(-1), sv.reshape(()), nv.reshape(()), mc.reshape(-1))
@@ -704,15 +705,15 @@ def fit_gp(
 
 def _check_fit_options(*, seed, num_inducing, valid_fraction, max_rounds, iters_per_round, patience, jitter,
                        min_noise_var, max_seconds, meta, progress) -> None:
-    if not is_int(seed):
+    if as_int(seed) is None:
         raise ConfigError(f"seed must be an integer, got {seed!r}")
-    if num_inducing is not None and (not is_int(num_inducing) or num_inducing < 1):
+    if num_inducing is not None and (as_int(num_inducing) is None or num_inducing < 1):
         raise ConfigError(f"num_inducing must be an integer >= 1 or None, got {num_inducing!r}")
     if not is_real(valid_fraction) or not 0.0 <= valid_fraction < 1.0:
         raise ConfigError(f"valid_fraction must be a number in [0, 1), got {valid_fraction!r}")
     for name, v, lo in (("max_rounds", max_rounds, 0), ("iters_per_round", iters_per_round, 1),
                         ("patience", patience, 1)):
-        if not is_int(v) or v < lo:
+        if as_int(v) is None or v < lo:
             raise ConfigError(f"{name} must be an integer >= {lo}, got {v!r}")
     for name, v in (("jitter", jitter), ("min_noise_var", min_noise_var)):
         if not is_real(v) or not (math.isfinite(v) and v >= 0):

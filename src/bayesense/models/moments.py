@@ -34,7 +34,7 @@ from typing import NamedTuple
 import numpy as np
 import torch
 
-from ..checks import is_int
+from ..checks import as_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import as_tensor, check_finite, check_psd, cholesky, symmetrize
 
@@ -150,16 +150,16 @@ class PartialMoments:
         p = gp.params
         D = p.input_dim
         self.gp = gp
-        if isinstance(uncertain_dims, str | bytes) or not all(is_int(d) for d in uncertain_dims):
+        if isinstance(uncertain_dims, str | bytes) or not all(as_int(d) is not None for d in uncertain_dims):
             raise ConfigError(f"uncertain_dims must be a sequence of integer input dims, got {uncertain_dims!r}")
-        self.u_idx = [int(d) for d in uncertain_dims]
+        self.u_idx = [as_int(d) for d in uncertain_dims]
         if not self.u_idx or any(not 0 <= d < D for d in self.u_idx) or len(set(self.u_idx)) != len(self.u_idx):
             raise ShapeError(f"uncertain_dims must be distinct input dims in 0..{D - 1}, at least one; got {self.u_idx}")
         self.k_idx = [d for d in range(D) if d not in self.u_idx]
         Du = len(self.u_idx)
         mean_u = as_tensor(mean_u, name="belief mean")
         cov_u = as_tensor(cov_u, name="belief cov")
-        if mean_u.numel() != Du or cov_u.numel() != Du * Du or mean_u.dim() > 1 or cov_u.dim() > 2:
+        if mean_u.numel() != Du or cov_u.numel() != Du * Du:  # a batch of one, (1, Du) / (1, Du, Du), is fine
             raise ShapeError(f"with {Du} uncertain dim(s) the belief needs mean ({Du},) and cov ({Du}, {Du}); got "
                              f"{tuple(mean_u.shape)} and {tuple(cov_u.shape)}")
         mean_u = mean_u.reshape(Du)
