@@ -584,3 +584,15 @@ def test_fractions_and_row_counts_take_zero_d_and_integral_forms(tmp_path):
     SD.write_log(path, record)
     np.testing.assert_array_equal(SD.read_log(path, rate_hz=25.0, min_rows=5.0).pressure_kpa,
                                   SD.read_log(path, rate_hz=25.0, min_rows=5).pressure_kpa)
+
+
+def test_run_methods_refuses_pressures_outside_the_trained_range_as_the_other_entry_points(models, rec):
+    lo, hi = models.pressure_range_kpa
+    u = np.array(rec.pressure_kpa, dtype=float)
+    ok = S.run_methods(models, u, rec.sensor_v, ("polyfit",))["polyfit"].mean
+    np.testing.assert_array_equal(ok, S.make_estimator("polyfit", models).run(u, rec.sensor_v).mean)
+    for bad, phrase in ((hi + 1.0, "above the trained range"), (lo - 1.0, "below the trained range")):
+        v = u.copy()
+        v[7] = bad
+        with pytest.raises(OutOfDomainError, match=rf"pressure_kpa\[7\] = .*{phrase}"):
+            S.run_methods(models, v, rec.sensor_v, ("polyfit",))

@@ -775,6 +775,19 @@ def load_models(path=None, *, progress: Callable[[str], None] | None = None) -> 
 # ------------------------------------------------------------------------------------------------
 # user input
 # ------------------------------------------------------------------------------------------------
+def _check_trained_range(u: np.ndarray, trained_range, name: str) -> None:
+    """Raise :class:`OutOfDomainError` naming the first sample of ``u`` (kPa) outside ``(lo, hi)``."""
+    lo, hi = trained_range
+    if u.min() < lo:
+        i = int(np.argmin(u))
+        raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is below the trained range {lo:g}-{hi:g} kPa "
+                               "(pressures must be >= 0)")
+    if u.max() > hi:
+        i = int(np.argmax(u))
+        raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is above the trained range {lo:g}-{hi:g} kPa; "
+                               "the models are not trained there (refused, not clipped)")
+
+
 def validate_nominal_pressure(p, offset_kpa: float = 0.0, trained_range=(P_MIN_KPA, P_MAX_KPA),
                               name: str = "pressure_kpa") -> np.ndarray:
     """Check a nominal pressure sequence before it is run: refuses (never clips) bad values.
@@ -791,15 +804,7 @@ def validate_nominal_pressure(p, offset_kpa: float = 0.0, trained_range=(P_MIN_K
     r = _as_list(trained_range)
     if not (r is not None and len(r) == 2 and all(is_real(v) and not math.isnan(v) for v in r) and r[0] <= r[1]):
         raise ConfigError(f"trained_range must be (low, high) kPa with low <= high, got {trained_range!r}")
-    lo, hi = r
-    if u.min() < lo:
-        i = int(np.argmin(u))
-        raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is below the trained range {lo:g}-{hi:g} kPa "
-                               "(pressures must be >= 0)")
-    if u.max() > hi:
-        i = int(np.argmax(u))
-        raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is above the trained range {lo:g}-{hi:g} kPa; "
-                               "the models are not trained there (refused, not clipped)")
+    _check_trained_range(u, r, name)
     if not math.isfinite(offset_kpa):
         raise OutOfDomainError(f"offset {offset_kpa} kPa is not finite")
     a = u + offset_kpa
@@ -1164,11 +1169,17 @@ def run_methods(models: SoftRobotModels, pressure_kpa, sensor_v, methods: Sequen
 
     Returns:
         ``{method: Estimate}`` in the order of ``methods``.
+
+    Raises:
+        OutOfDomainError: a pressure outside the models' trained range (refused, not clipped, as
+        :func:`evaluate`, :func:`filter_log` and ``SoftRobotEstimator.step`` refuse it).
+        ShapeError / NonFiniteError / ConfigError: a malformed record or option.
     """
     _check_models(models)
     methods = _check_methods(methods)
     seed = check_seed(seed)
-    validate_record(pressure_kpa, sensor_v)
+    u, _ = validate_record(pressure_kpa, sensor_v)
+    _check_trained_range(u, models.pressure_range_kpa, "pressure_kpa")  # as evaluate, filter_log and step do
     adv = progress or (lambda n=1: None)
     out = {}
     for m in methods:
