@@ -418,6 +418,9 @@ def test_resamplers_refuse_a_missing_generator_and_keep_unnormalized_weights(sch
         scheme(T([0.5, 0.5]), None)
     idx = scheme(T([2.0, 3.0, 5.0]), gen())
     assert idx.shape == (3,) and int(idx.min()) >= 0 and int(idx.max()) <= 2
+    # closed form: all the weight on one particle, normalized or not, makes every ancestor that one
+    for w in (T([0.0, 7.0, 0.0, 0.0]), T([0.0, 1.0, 0.0, 0.0])):
+        assert torch.equal(scheme(w, gen()), torch.ones(4, dtype=torch.long))
 
 
 def test_offspring_counts_and_counts_to_indices_check_their_inputs():

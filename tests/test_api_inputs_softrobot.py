@@ -72,12 +72,13 @@ def test_step_refuses_non_real_or_non_scalar(models, bad, err, phrase, which):
 def test_refused_steps_leave_the_estimator_as_it_was(models, rec, method):
     ref = SoftRobotEstimator(method, models=models, seed=5)
     est = SoftRobotEstimator(method, models=models, seed=5)
-    bad = [(float("nan"), 0.027), (10.0, math.inf), (200.0, 0.027), ("x", 0.027), (np.ones(2), 0.027),
-           (None, 0.027), (10.0, 1 + 1j), (True, 0.027)]
+    bad = [(float("nan"), 0.027, NonFiniteError), (10.0, math.inf, NonFiniteError), (200.0, 0.027, OutOfDomainError),
+           ("x", 0.027, OutOfDomainError), (np.ones(2), 0.027, ShapeError), (None, 0.027, OutOfDomainError),
+           (10.0, 1 + 1j, OutOfDomainError), (True, 0.027, OutOfDomainError)]
     for t in range(12):
         a = ref.step(float(rec.pressure_kpa[t]), float(rec.sensor_v[t]))
-        for u, y in bad:
-            with pytest.raises((OutOfDomainError, ShapeError, NonFiniteError)):
+        for u, y, err in bad:
+            with pytest.raises(err):
                 est.step(u, y)
         b = est.step(float(rec.pressure_kpa[t]), float(rec.sensor_v[t]))
         assert (a.mean, a.step) == (b.mean, b.step)
