@@ -27,6 +27,11 @@ def is_real(v) -> bool:
     return isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool | np.bool_)
 
 
+def is_finite_real(v) -> bool:
+    """:func:`is_real` and finite (not NaN or ±inf)."""
+    return is_real(v) and math.isfinite(v)
+
+
 def as_int(v) -> int | None:
     """``v`` as an int when it is an integer value, else None: a Python or numpy integer, an
     integral finite float (``1e3`` particles), or a 0-d array/tensor holding one; never a bool."""

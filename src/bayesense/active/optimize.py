@@ -22,7 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..checks import is_int, is_real
+from ..checks import is_finite_real, is_int
 from ..errors import ConfigError, NonFiniteError, ShapeError
 from ..gaussian import as_tensor
 from .box import ActionBox
@@ -39,7 +39,7 @@ def _int_option(name: str, v, lo: int) -> int:
 
 
 def _real_option(name: str, v, positive: bool) -> float:
-    if not (is_real(v) and math.isfinite(v) and (v > 0 if positive else v >= 0)):
+    if not (is_finite_real(v) and (v > 0 if positive else v >= 0)):
         raise ConfigError(f"{name} must be a finite number {'>' if positive else '>='} 0, got {v!r}")
     return float(v)
 

@@ -58,7 +58,17 @@ import numpy as np
 import torch
 
 from .. import __version__
-from ..checks import MAX_SEED, as_int, check_seed, is_int, is_real, real_array, real_scalar, to_numpy
+from ..checks import (
+    MAX_SEED,
+    as_int,
+    check_seed,
+    is_finite_real,
+    is_int,
+    is_real,
+    real_array,
+    real_scalar,
+    to_numpy,
+)
 from ..errors import (
     ConfigError,
     DataFileError,
@@ -220,11 +230,11 @@ def denoise_labels(camera_deg, noise_sd_deg: float | None = None,
     from scipy.ndimage import gaussian_filter1d
 
     x = _labels(camera_deg)
-    if noise_sd_deg is not None and not (is_real(noise_sd_deg) and math.isfinite(noise_sd_deg) and noise_sd_deg >= 0):
+    if noise_sd_deg is not None and not (is_finite_real(noise_sd_deg) and noise_sd_deg >= 0):
         raise ConfigError(f"noise_sd_deg must be a finite sd >= 0 deg (or None: estimated), got {noise_sd_deg!r}")
     widths_in, widths = widths, _as_list(widths)
     if (not widths
-            or not all(is_real(w) and math.isfinite(w) and 0 < w <= x.size for w in widths)):
+            or not all(is_finite_real(w) and 0 < w <= x.size for w in widths)):
         raise ConfigError(f"widths must be a non-empty sequence of kernel sds in (0, {x.size}] samples, got {widths_in!r}")
     sc = camera_noise_sd(x) if noise_sd_deg is None else float(noise_sd_deg)
     sure = {}
@@ -330,7 +340,7 @@ class TrainConfig:
             _check_int(self, n, 1)
         _check_int(self, "exact_subset", 0)
         v = self.cvae_lr
-        if not (is_real(v) and math.isfinite(v) and v > 0):
+        if not (is_finite_real(v) and v > 0):
             raise ConfigError(f"TrainConfig.cvae_lr must be a finite number > 0, got {v!r}")
         for n in ("cvae_max_seconds", "rnn_max_seconds"):  # inf: no time cap (the fits take it)
             v = getattr(self, n)
@@ -731,12 +741,12 @@ def _check_info(info, mpath: Path) -> dict:
     if not isinstance(info, dict):
         raise ModelFileError(f"{mpath}: 'info' must be an object, got {type(info).__name__}")
     r = info.get("pressure_range_kpa", [P_MIN_KPA, P_MAX_KPA])
-    if not (isinstance(r, list | tuple) and len(r) == 2 and all(is_real(v) and math.isfinite(v) for v in r)
+    if not (isinstance(r, list | tuple) and len(r) == 2 and all(is_finite_real(v) for v in r)
             and 0 <= r[0] <= r[1]):
         raise ModelFileError(f"{mpath}: info.pressure_range_kpa must be [low, high] kPa with 0 <= low <= high, "
                              f"got {r!r}"[:300])
     rate = info.get("sample_rate_hz", SAMPLE_RATE_HZ)
-    if not (is_real(rate) and math.isfinite(rate) and rate > 0):
+    if not (is_finite_real(rate) and rate > 0):
         raise ModelFileError(f"{mpath}: info.sample_rate_hz must be a finite rate > 0 Hz, got {rate!r}")
     return info
 
@@ -862,9 +872,9 @@ def calibration_signals(seed: int, n: int = 12, duration_s: float = 40.0,
     if as_int(n) is None or n < 1:
         raise ConfigError(f"n must be an integer >= 1, got {n!r}")
     n = as_int(n)
-    if not (is_real(duration_s) and math.isfinite(duration_s) and MIN_SAMPLES / SAMPLE_RATE_HZ <= duration_s <= 3600.0):
+    if not (is_finite_real(duration_s) and MIN_SAMPLES / SAMPLE_RATE_HZ <= duration_s <= 3600.0):
         raise ConfigError(f"duration_s must be from {MIN_SAMPLES / SAMPLE_RATE_HZ:g} to 3600 s, got {duration_s!r}")
-    if not (is_real(max_offset_kpa) and math.isfinite(max_offset_kpa) and 0 <= max_offset_kpa <= MAX_CAL_OFFSET_KPA):
+    if not (is_finite_real(max_offset_kpa) and 0 <= max_offset_kpa <= MAX_CAL_OFFSET_KPA):
         raise ConfigError(f"max_offset_kpa must be in 0 … {MAX_CAL_OFFSET_KPA:g} kPa, got {max_offset_kpa!r}")
     rng = np.random.default_rng([int(seed), 4242])
     T = int(round(duration_s * SAMPLE_RATE_HZ))
@@ -954,14 +964,14 @@ class CalibrationConfig:
                               ("pf_noise_scales", 0.0, True)):
             g = getattr(self, n)
             vals = _as_list(g)
-            ok = bool(vals) and all(is_real(v) and math.isfinite(v) and (v > lo if strict else v >= lo) for v in vals)
+            ok = bool(vals) and all(is_finite_real(v) and (v > lo if strict else v >= lo) for v in vals)
             if not ok:
                 raise ConfigError(f"CalibrationConfig.{n} must be a non-empty tuple of finite numbers "
                                   f"{'>' if strict else '>='} {lo:g}, got {g!r}")
             object.__setattr__(self, n, tuple(vals))  # a numpy grid is stored as a tuple of floats
         _check_int(self, "runs", 1)
         v = self.duration_s
-        if not (is_real(v) and math.isfinite(v) and MIN_SAMPLES / SAMPLE_RATE_HZ <= v <= 3600.0):
+        if not (is_finite_real(v) and MIN_SAMPLES / SAMPLE_RATE_HZ <= v <= 3600.0):
             raise ConfigError(f"CalibrationConfig.duration_s must be from {MIN_SAMPLES / SAMPLE_RATE_HZ:g} to 3600 s, got {v!r}")
 
     @classmethod
@@ -1000,7 +1010,7 @@ def calibrate_dbn(models: SoftRobotModels, seed: int, cfg: CalibrationConfig | N
     cfg = CalibrationConfig() if cfg is None else cfg
     if not isinstance(cfg, CalibrationConfig):
         raise ConfigError(f"cfg must be a CalibrationConfig, got {cfg!r}")
-    if camera_sd_deg is not None and not (is_real(camera_sd_deg) and math.isfinite(camera_sd_deg) and camera_sd_deg > 0):
+    if camera_sd_deg is not None and not (is_finite_real(camera_sd_deg) and camera_sd_deg > 0):
         raise ConfigError(f"camera_sd_deg must be a finite sd > 0 deg (or None: estimated), got {camera_sd_deg!r}")
     adv = progress or (lambda n=1: None)
     signals = calibration_signals(seed, n=cfg.runs, duration_s=cfg.duration_s)
@@ -1359,7 +1369,7 @@ class BenchmarkConfig:
             v = getattr(self, n)
             if n == "duration_s" and v is None:
                 continue
-            if not (is_real(v) and math.isfinite(v) and lo <= v <= (hi if n == "duration_s" else 3600.0)):
+            if not (is_finite_real(v) and lo <= v <= (hi if n == "duration_s" else 3600.0)):
                 top = f"{hi:g} s (the test signals' length)" if n == "duration_s" else "3600 s"
                 raise ConfigError(f"BenchmarkConfig.{n} must be a duration from {lo:g} s to {top}, got {v!r}")
         for n in ("figures", "is_quick"):

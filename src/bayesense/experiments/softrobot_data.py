@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import as_int, check_seed, is_real, real_array, real_scalar
+from ..checks import as_int, check_seed, is_finite_real, real_array, real_scalar
 from ..errors import ConfigError, DataFileError, ShapeError
 from ..sim.pneunet import Run, run
 from ..sim.pneunet_data import N_EPOCHS, SAMPLE_RATE_HZ, TEST_OFFSETS, collect_training_data, test_signals
@@ -112,7 +112,7 @@ class Record:
             a = getattr(self, name)
             if a is not None and a.size != n:
                 raise ShapeError(f"Record.{name} has {a.size} samples but pressure_kpa has {n}")
-        if not (is_real(self.dt_s) and math.isfinite(self.dt_s) and self.dt_s > 0):
+        if not (is_finite_real(self.dt_s) and self.dt_s > 0):
             raise ConfigError(f"Record.dt_s must be a finite sample period > 0 s, got {self.dt_s!r}")
 
     def __len__(self) -> int:
@@ -310,7 +310,7 @@ def read_training_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColu
 
 def check_pressure_range(record: Record, lo: float, hi: float, column: str = "pressure_kpa") -> None:
     """Refuse (never clip) pressures outside the models' trained range ``[lo, hi]`` kPa, naming the row."""
-    if not all(is_real(v) and math.isfinite(v) for v in (lo, hi)) or lo > hi:
+    if not all(is_finite_real(v) for v in (lo, hi)) or lo > hi:
         raise ConfigError(f"the trained range must be finite with low <= high, got [{lo!r}, {hi!r}] kPa")
     u = record.pressure_kpa
     bad = np.flatnonzero(~((u >= lo) & (u <= hi)))  # NaN is outside every range
@@ -357,7 +357,7 @@ def write_columns(path, data: dict[str, np.ndarray]) -> Path:
 
 def require_rate_match(record: Record, model_rate_hz: float) -> None:
     """The models are discrete-time at their training rate: a log at another rate is refused."""
-    if not (is_real(model_rate_hz) and math.isfinite(model_rate_hz) and model_rate_hz > 0):
+    if not (is_finite_real(model_rate_hz) and model_rate_hz > 0):
         raise ConfigError(f"the models' rate must be a finite number > 0 Hz, got {model_rate_hz!r}")
     if abs(record.rate_hz - float(model_rate_hz)) > 1e-9 * float(model_rate_hz):
         where = f"{record.path}: " if record.path is not None else ""

@@ -51,7 +51,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..checks import as_int, check_seed, is_real, real_array
+from ..checks import as_int, check_seed, is_finite_real, is_real, real_array
 from ..errors import ConfigError, InsufficientDataError, NonFiniteError, ShapeError
 from ..filters import GPConditional, Linearization, Linearized, StateSpaceModel, step
 from ..filters.particle import ParticleBelief, pf_step
@@ -221,7 +221,7 @@ class DBNConfig:
         for name in ("x0_sd_deg", "offset_prior_sd_kpa", "offset_walk_sd_kpa", "process_noise_scale",
                      "sensor_noise_scale", "pf_jitter_deg", "pf_sensor_noise_scale"):
             v = getattr(self, name)
-            if not (is_real(v) and math.isfinite(v) and v >= 0):
+            if not (is_finite_real(v) and v >= 0):
                 raise ConfigError(f"DBNConfig.{name} must be a finite number >= 0, got {v!r}")
             if type(v) is not float:  # a numpy scalar or an int: a plain float, so the config stays JSON
                 object.__setattr__(self, name, float(v))

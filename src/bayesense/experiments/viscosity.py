@@ -27,7 +27,7 @@ import torch
 
 from .. import __version__
 from ..active import ActionBox, InformationObjective, make_strategy
-from ..checks import check_seed, is_int, is_real, to_numpy
+from ..checks import check_seed, is_finite_real, is_int, to_numpy
 from ..errors import (
     ConfigError,
     InsufficientDataError,
@@ -542,7 +542,7 @@ def _real_pair(v) -> bool:
     if isinstance(v, np.ndarray | torch.Tensor) and tuple(v.shape) == (2,):
         v = v.tolist()  # set by hand in memory (a file's JSON holds lists)
     return (isinstance(v, list | tuple) and len(v) == 2
-            and all(is_real(t) and math.isfinite(t) for t in v))
+            and all(is_finite_real(t) for t in v))
 
 
 def check_sensor_meta(gp: GP, where: str = "the model") -> None:

@@ -46,7 +46,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bayesense.checks import is_real, to_numpy
+from bayesense.checks import is_finite_real, is_real, to_numpy
 from bayesense.errors import ConfigError, InsufficientDataError, LayoutWarning, NonFiniteError, ShapeError
 
 __all__ = [
@@ -332,7 +332,7 @@ class RunNormalizer:
         if not np.all(np.isfinite(v)):
             raise NonFiniteError("loadings hold NaN/inf values; finite values are required")
         sc = self.scale
-        if not (is_real(sc) and math.isfinite(sc) and sc > 0):
+        if not (is_finite_real(sc) and sc > 0):
             raise ConfigError(f"scale must be a positive finite number (the reference's first-PC s.d.), got {sc!r}")
         object.__setattr__(self, "loadings", v)
         object.__setattr__(self, "frame_rate", _check_frame_rate(self.frame_rate))

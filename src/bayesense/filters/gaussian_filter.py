@@ -403,6 +403,7 @@ class GaussianFilter:
         self.missing = missing
         self._belief = prior
         self.t = 0
+        self._inputs_k = -1  # the input size last checked against the model (-1: none yet)
 
     @property
     def belief(self) -> Gaussian:
@@ -419,7 +420,10 @@ class GaussianFilter:
         """Advance one step with inputs ``u_t`` ``(*b, k)`` and observation ``y_t`` ``(*b, m)`` (or ``None``)."""
         u, y, observed = check_step(inputs, y, self.model.obs_dim, self.missing, self._belief.mean.dtype,
                                     self._belief.batch_shape)
-        check_inputs_fit(self.model, None if u is None else u.shape[-1])
+        k = None if u is None else u.shape[-1]
+        if k != self._inputs_k:  # the model's needs do not change: check each input size once
+            check_inputs_fit(self.model, k)
+            self._inputs_k = k
         s = step(self._belief, self.model, u, y, moments=self.moments, observed=observed)
         self._belief = s.filtered
         self.t += 1

@@ -383,10 +383,11 @@ class ParticleFilter:
         self.model = model
         self.generator = generator
         self.resample = get_resampler(resample)
-        self.ess_threshold = float(ess_threshold)
+        self.ess_threshold = ess_threshold
         self.missing = missing
         self._belief = initial
         self.t = 0
+        self._inputs_k = -1  # the input size last checked against the model (-1: none yet)
 
     @property
     def belief(self) -> ParticleBelief:
@@ -396,7 +397,10 @@ class ParticleFilter:
         """Advance one step with inputs ``(*b, k)`` and observation ``(*b, m)`` (or ``None``)."""
         u, y, observed = check_step(inputs, y, self.model.obs_dim, self.missing, self._belief.particles.dtype,
                                     self._belief.batch_shape, into=True)
-        check_inputs_fit(self.model, None if u is None else u.shape[-1])
+        k = None if u is None else u.shape[-1]
+        if k != self._inputs_k:  # the model's needs do not change: check each input size once
+            check_inputs_fit(self.model, k)
+            self._inputs_k = k
         s = pf_step(self._belief, self.model, u, y, generator=self.generator, resample=self.resample,
                     ess_threshold=self.ess_threshold, observed=observed)
         self._belief = s.belief

@@ -140,7 +140,7 @@ import numpy as np
 
 from bayesense.errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 
-from ..checks import is_int, is_real, to_numpy
+from ..checks import is_finite_real, is_int, is_real, to_numpy
 
 __all__ = [
     "ACTION_BOX",
@@ -441,14 +441,14 @@ class BottleRigConfig:
                     "tangential_stiffness_n_per_mm", "drift_tau_s")
         for name in positive:
             v = getattr(self, name)
-            if not (is_real(v) and math.isfinite(v) and v > 0):
+            if not (is_finite_real(v) and v > 0):
                 raise ConfigError(f"BottleRigConfig.{name} must be a positive finite number, got {v!r}")
         for name in ("amplitude_deg", "ramp_s", "residual_slosh_rad", "settle_s", "noise_counts", "gain_spread",
                      "drift_wobble", "patch_jitter_texels", "grip_height_m", "axis_height_m"):
             v = getattr(self, name)
-            if not (is_real(v) and math.isfinite(v) and v >= 0):
+            if not (is_finite_real(v) and v >= 0):
                 raise ConfigError(f"BottleRigConfig.{name} must be a finite number >= 0, got {v!r}")
-        if not (is_real(self.axis_offset_m) and math.isfinite(self.axis_offset_m)):
+        if not is_finite_real(self.axis_offset_m):
             raise ConfigError(f"BottleRigConfig.axis_offset_m must be finite, got {self.axis_offset_m!r}")
         for name in ("finger_force_n", "pad_share", "drift_creep"):
             pair = getattr(self, name)

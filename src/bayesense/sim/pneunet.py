@@ -49,7 +49,7 @@ from dataclasses import dataclass, field, fields, is_dataclass, replace
 import numpy as np
 from scipy.signal import lfilter
 
-from bayesense.checks import MAX_SEED, is_int, is_real, real_array, real_scalar
+from bayesense.checks import MAX_SEED, is_finite_real, is_int, real_array, real_scalar
 from bayesense.errors import ConfigError, InsufficientDataError, NonFiniteError, OutOfDomainError, ShapeError
 
 __all__ = [
@@ -83,7 +83,7 @@ def _check_reals(cfg, names) -> None:
     """Every field in ``names`` a finite real number (not a bool, not a string)."""
     for n in names:
         v = getattr(cfg, n)
-        if not (is_real(v) and math.isfinite(v)):
+        if not is_finite_real(v):
             raise ConfigError(f"{type(cfg).__name__}.{n} must be a finite real number, got {v!r}")
 
 
@@ -183,7 +183,7 @@ class SensorConfig:
 
     def __post_init__(self) -> None:
         _check_reals(self, [f.name for f in fields(self) if f.name != "adc_bits"])
-        if not (is_int(self.adc_bits) or (is_real(self.adc_bits) and math.isfinite(self.adc_bits))):
+        if not is_finite_real(self.adc_bits):
             raise ConfigError(f"SensorConfig.adc_bits must be an integer, got {self.adc_bits!r}")
         ok = (
             self.r0_ohm > 0
@@ -240,7 +240,7 @@ class PneuNetConfig:
             if not isinstance(getattr(self, name), cls):
                 raise ConfigError(f"PneuNetConfig.{name} must be a {cls.__name__}, got {getattr(self, name)!r}")
         _check_reals(self, ("sample_rate_hz",))
-        if not (is_int(self.substeps) or (is_real(self.substeps) and math.isfinite(self.substeps))):
+        if not is_finite_real(self.substeps):
             raise ConfigError(f"PneuNetConfig.substeps must be an integer, got {self.substeps!r}")
         if not (self.sample_rate_hz > 0 and int(self.substeps) == self.substeps
                 and 1 <= self.substeps <= MAX_SUBSTEPS):
