@@ -204,6 +204,16 @@ def test_run_and_streaming_refuse_inputs_the_model_does_not_read(lin, prior):
         run(prior, lin, YS, None, moments=Linearized())
     with pytest.raises(ShapeError, match="reads inputs of 1 component"):
         GaussianFilter(lin, prior, moments=Linearized()).step(torch.zeros(3, dtype=F64), YS[0])
+    # the streaming filters check each input size once: a valid size first, then a wrong one, is
+    # still refused (every time), and the valid size keeps working; same for the particle filter
+    for f in (GaussianFilter(lin, prior, moments=Linearized()),
+              ParticleFilter(lin, ParticleBelief.from_gaussian(prior, 20, gen()), generator=gen())):
+        f.step(US[0], YS[0])
+        for _ in range(2):
+            with pytest.raises(ShapeError, match="reads inputs of 1 component"):
+                f.step(torch.zeros(3, dtype=F64), YS[0])
+        f.step(US[0], YS[0])
+        assert f.t == 2
 
 
 def test_a_gp_conditional_refuses_inputs_without_the_components_it_reads(gp):
