@@ -158,9 +158,11 @@ def test_soft_robot_estimator_with_default_models():
     from bayesense.api import SoftRobotEstimator
 
     est = SoftRobotEstimator()
-    e = est.step(10.0, 0.25)
+    e = est.step(10.0, 0.025)
     assert e.step == 1 and math.isfinite(e.mean)
     with pytest.raises(NonFiniteError):
-        est.step(float("nan"), 0.25)
+        est.step(float("nan"), 0.025)
     with pytest.raises(OutOfDomainError):
-        est.step(500.0, 0.25)
+        est.step(500.0, 0.025)
+    with pytest.raises(OutOfDomainError, match="sensor models accept"):
+        est.step(10.0, 0.25)  # ten times the divider's voltage: another sensor or wiring

@@ -171,6 +171,7 @@ class SoftRobotEstimator:
         self.method = method
         self._stream = S.make_estimator(method, self.models, seed=seed).stream()
         self._range = self.models.pressure_range_kpa
+        self._sensor = self.models.sensor_domain_v
         self._to_float = real_scalar  # the slow path of step (a Python float skips it)
         self.step_count = 0
 
@@ -180,8 +181,10 @@ class SoftRobotEstimator:
         Both are checked before the filter moves: a refused step leaves the estimator as it was.
 
         Raises:
-            OutOfDomainError: not a real number (None, a string, a bool, complex), or a pressure
-                outside the models' trained range. ShapeError: an array that is not a single value.
+            OutOfDomainError: not a real number (None, a string, a bool, complex), a pressure
+                outside the models' trained range, or a voltage outside the models'
+                ``sensor_domain_v`` (the training range widened by its span on each side).
+            ShapeError: an array that is not a single value.
             NonFiniteError: NaN/inf.
         """
         u = pressure_kpa if type(pressure_kpa) is float else self._to_float(pressure_kpa, "pressure_kpa")
@@ -195,6 +198,11 @@ class SoftRobotEstimator:
             from .errors import OutOfDomainError
 
             raise OutOfDomainError(f"pressure {u:g} kPa is outside the trained range [{lo:g}, {hi:g}] kPa")
+        if self._sensor is not None and not self._sensor[0] <= y <= self._sensor[1]:
+            from .errors import OutOfDomainError
+            from .experiments.softrobot_estimators import sensor_domain_message
+
+            raise OutOfDomainError(f"sensor {sensor_domain_message(y, self._sensor)}")
         t0 = time.perf_counter()
         m, v = self._stream.step(u, y)
         ms = (time.perf_counter() - t0) * 1e3

@@ -98,9 +98,11 @@ from .softrobot_estimators import (
     SENSOR_MV_PER_V,
     DBNConfig,
     Estimate,
+    check_sensor_domain,
     make_estimator,
     validate_record,
 )
+from .softrobot_estimators import check_trained_range as _check_trained_range
 
 __all__ = [
     "EXPERIMENT",
@@ -149,6 +151,10 @@ MAX_CAL_OFFSET_KPA = 30.0  # calibration_signals: the sequences keep 73 - 2 * of
 MIN_SAMPLES = 10  # 0.4 s at 25 Hz: the shortest record the estimators accept
 ROBUSTNESS_SEED_OFFSET = 5000  # benchmark's random sequences: calibration_signals(seed + 5000), never the calibration seed
 SAMPLE_RATE_HZ = 25.0
+# SoftRobotModels.sensor_domain_v: how far (in spans of the training data's sensor range) a reading may
+# lie outside that range. The test signals reach 0.6 % of the span below it (the +5 kPa offset,
+# drift, noise); a reading in mV instead of V lies ~1000 spans out.
+SENSOR_MARGIN_SPANS = 1.0
 
 # Paper 001, Table I: nRMSE % mean (std)
 PAPER_TABLE: dict[str, dict[str, tuple[float, float]]] = {
@@ -296,6 +302,23 @@ class SoftRobotModels:
         """The nominal-pressure range the models were trained on."""
         r = self.info.get("pressure_range_kpa", [P_MIN_KPA, P_MAX_KPA])
         return float(r[0]), float(r[1])
+
+    @property
+    def sensor_range_v(self) -> tuple[float, float] | None:
+        """The sensor voltages of the training data (min, max); ``None`` for models that did not record them."""
+        r = self.info.get("sensor_range_v")
+        return None if r is None else (float(r[0]), float(r[1]))
+
+    @property
+    def sensor_domain_v(self) -> tuple[float, float] | None:
+        """The sensor voltages accepted as input: the training range widened by
+        :data:`SENSOR_MARGIN_SPANS` of its span on each side (drift, a perturbed pressure and noise
+        stay inside; a reading in mV, a sign flip or another sensor do not). ``None``: unchecked."""
+        r = self.sensor_range_v
+        if r is None:
+            return None
+        w = SENSOR_MARGIN_SPANS * (r[1] - r[0])
+        return r[0] - w, r[1] + w
 
 
 @dataclass(frozen=True)
@@ -510,6 +533,7 @@ def train_models(seed: int = 0, config: TrainConfig | None = None,
                   "sample_rate_hz": 1.0 / float(train.dt_s),
                   "pressure_range_kpa": p_range,
                   "angle_range_deg": [float(train.camera_deg.min()), float(train.camera_deg.max())],
+                  "sensor_range_v": [float(train.sensor_v.min()), float(train.sensor_v.max())],
                   "seconds": {}, "gp_validation": {}, "camera_sd_deg_train": cam_sd, "label_denoising": den}
 
     gps = {}
@@ -544,6 +568,7 @@ def train_models(seed: int = 0, config: TrainConfig | None = None,
         cvaes[name] = fit_cvae(X, T, Xv, Tv, seed=int(seed), lr=cfg.cvae_lr,
                                max_epochs=cfg.cvae_max_epochs, patience=cfg.cvae_patience,
                                max_seconds=cfg.cvae_max_seconds)
+        cvaes[name].meta = {"experiment": EXPERIMENT, "role": name}
     info["seconds"]["cvaes"] = time.perf_counter() - t_cv
     info["cvae_validation"] = {k: {"best_val_elbo": m.fit_info.best_val_elbo, "epochs": m.fit_info.epochs_run,
                                    "best_epoch": m.fit_info.best_epoch, "stop": m.fit_info.stop_reason,
@@ -623,6 +648,18 @@ def check_models_output(out_dir, inputs=(), option: str = "--out") -> Path:
                             inputs)
 
 
+def _with_role(cvae: CVAE, slot: str) -> CVAE:
+    """The CVAE, its ``meta`` stamped with the role of its slot (``"actuator"``/``"sensor"``), so that
+    loading can tell a swapped file (the two have the same sizes). A CVAE stamped with the other
+    role is refused: the models object holds them swapped."""
+    role = slot.removesuffix("_cvae")
+    got = cvae.meta.get("role", role)
+    if got != role:
+        raise ConfigError(f"models.{slot} is the {got!r} CVAE; it must be the {role!r} one (the two are swapped)")
+    cvae.meta = {**cvae.meta, "experiment": EXPERIMENT, "role": role}
+    return cvae
+
+
 def save_models(models: SoftRobotModels, out_dir) -> Path:
     """Write every model into ``out_dir`` (safetensors + JSON, never pickle) and a manifest ``models.json``.
 
@@ -652,8 +689,8 @@ def save_models(models: SoftRobotModels, out_dir) -> Path:
         save(models.sensor_gp, stage / _FILES["sensor_gp"])
         save(models.ss_transition_gp, stage / _FILES["ss_transition_gp"])
         save(models.ss_sensor_gp, stage / _FILES["ss_sensor_gp"])
-        save_cvae(models.actuator_cvae, stage / _FILES["actuator_cvae"])
-        save_cvae(models.sensor_cvae, stage / _FILES["sensor_cvae"])
+        for k in ("actuator_cvae", "sensor_cvae"):
+            save_cvae(_with_role(getattr(models, k), k), stage / _FILES[k])
         save_polyfit(models.polyfit, stage / _FILES["polyfit"])
         save_rnn(models.rnn, stage / _FILES["rnn"])
         manifest = {"format": MODELS_FORMAT, "format_version": MODELS_FORMAT_VERSION, "experiment": EXPERIMENT,
@@ -723,6 +760,11 @@ def _load_dir(d: Path) -> SoftRobotModels:
                                  f"{role!r} GP with inputs {_GP_INPUTS[role]} (a file of another role was put there)")
     cvaes = {k: load_cvae(paths[k]) for k in ("actuator_cvae", "sensor_cvae")}
     for k, c in cvaes.items():
+        role = k.removesuffix("_cvae")
+        got = c.meta.get("role", role)  # files written before the role was stamped carry none
+        if got != role:
+            raise ModelFileError(f"{paths[k]} holds the {got!r} CVAE; {k} must be the {role!r} CVAE "
+                                 "(a file of another role was put there)")
         if (c.config.cond_dim, c.config.target_dim) != (3, 1):
             raise ModelFileError(f"{paths[k]}: a CVAE of {c.config.cond_dim} inputs and {c.config.target_dim} targets; "
                                  f"{k} must have 3 inputs and 1 target")
@@ -745,6 +787,10 @@ def _check_info(info, mpath: Path) -> dict:
             and 0 <= r[0] <= r[1]):
         raise ModelFileError(f"{mpath}: info.pressure_range_kpa must be [low, high] kPa with 0 <= low <= high, "
                              f"got {r!r}"[:300])
+    v = info.get("sensor_range_v")
+    if v is not None and not (isinstance(v, list | tuple) and len(v) == 2 and all(is_finite_real(a) for a in v)
+                              and v[0] < v[1]):
+        raise ModelFileError(f"{mpath}: info.sensor_range_v must be [low, high] V with low < high, got {v!r}"[:300])
     rate = info.get("sample_rate_hz", SAMPLE_RATE_HZ)
     if not (is_finite_real(rate) and rate > 0):
         raise ModelFileError(f"{mpath}: info.sample_rate_hz must be a finite rate > 0 Hz, got {rate!r}")
@@ -785,19 +831,6 @@ def load_models(path=None, *, progress: Callable[[str], None] | None = None) -> 
 # ------------------------------------------------------------------------------------------------
 # user input
 # ------------------------------------------------------------------------------------------------
-def _check_trained_range(u: np.ndarray, trained_range, name: str) -> None:
-    """Raise :class:`OutOfDomainError` naming the first sample of ``u`` (kPa) outside ``(lo, hi)``."""
-    lo, hi = trained_range
-    if u.min() < lo:
-        i = int(np.argmin(u))
-        raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is below the trained range {lo:g}-{hi:g} kPa "
-                               "(pressures must be >= 0)")
-    if u.max() > hi:
-        i = int(np.argmax(u))
-        raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is above the trained range {lo:g}-{hi:g} kPa; "
-                               "the models are not trained there (refused, not clipped)")
-
-
 def validate_nominal_pressure(p, offset_kpa: float = 0.0, trained_range=(P_MIN_KPA, P_MAX_KPA),
                               name: str = "pressure_kpa") -> np.ndarray:
     """Check a nominal pressure sequence before it is run: refuses (never clips) bad values.
@@ -1182,14 +1215,16 @@ def run_methods(models: SoftRobotModels, pressure_kpa, sensor_v, methods: Sequen
 
     Raises:
         OutOfDomainError: a pressure outside the models' trained range (refused, not clipped, as
-        :func:`evaluate`, :func:`filter_log` and ``SoftRobotEstimator.step`` refuse it).
+        :func:`evaluate`, :func:`filter_log` and ``SoftRobotEstimator.step`` refuse it), or a
+        sensor voltage outside :attr:`SoftRobotModels.sensor_domain_v`.
         ShapeError / NonFiniteError / ConfigError: a malformed record or option.
     """
     _check_models(models)
     methods = _check_methods(methods)
     seed = check_seed(seed)
-    u, _ = validate_record(pressure_kpa, sensor_v)
+    u, y = validate_record(pressure_kpa, sensor_v)
     _check_trained_range(u, models.pressure_range_kpa, "pressure_kpa")  # as evaluate, filter_log and step do
+    check_sensor_domain(y, models.sensor_domain_v, "sensor_v")
     adv = progress or (lambda n=1: None)
     out = {}
     for m in methods:
@@ -1231,9 +1266,10 @@ def filter_log(models: SoftRobotModels, record: Record, methods: Sequence[str] =
 
     Raises:
         ConfigError: unknown method, a log at another rate than the models'.
-        DataFileError: pressures outside the trained range; a constant angle column (nRMSE undefined).
+        DataFileError: pressures outside the trained range, sensor voltages outside
+            :attr:`SoftRobotModels.sensor_domain_v`; a constant angle column (nRMSE undefined).
     """
-    from .softrobot_data import check_pressure_range, require_rate_match
+    from .softrobot_data import check_pressure_range, check_sensor_column, require_rate_match
 
     _check_models(models)
     methods = _check_methods(methods)
@@ -1244,6 +1280,7 @@ def filter_log(models: SoftRobotModels, record: Record, methods: Sequence[str] =
         raise ConfigError(f"record must be a softrobot_data.Record (read_log), got {type(record).__name__}")
     require_rate_match(record, models.info.get("sample_rate_hz", SAMPLE_RATE_HZ))
     check_pressure_range(record, *models.pressure_range_kpa)
+    check_sensor_column(record, models.sensor_domain_v)
     u, y = validate_record(record.pressure_kpa, record.sensor_v, min_len=MIN_SAMPLES)
     ref = record.camera_deg
     if ref is not None and ref.shape != u.shape:

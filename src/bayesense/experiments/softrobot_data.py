@@ -38,6 +38,7 @@ __all__ = [
     "Record",
     "TrainingData",
     "check_pressure_range",
+    "check_sensor_column",
     "read_log",
     "read_training_log",
     "require_rate_match",
@@ -319,6 +320,20 @@ def check_pressure_range(record: Record, lo: float, hi: float, column: str = "pr
         where = f"{record.path}: " if record.path is not None else ""
         raise DataFileError(f"{where}{record.where(i)} column '{column}' is {u[i]:g} kPa, outside the trained range "
                             f"{lo:g}-{hi:g} kPa (refused, not clipped)")
+
+
+def check_sensor_column(record: Record, domain, column: str = "sensor_v") -> None:
+    """Refuse sensor voltages outside ``domain`` (``SoftRobotModels.sensor_domain_v``; ``None``: no check), naming the row."""
+    from .softrobot_estimators import sensor_domain_message
+
+    if domain is None:
+        return
+    y = record.sensor_v
+    bad = np.flatnonzero(~((y >= domain[0]) & (y <= domain[1])))  # NaN is outside every range
+    if bad.size:
+        i = int(bad[0])
+        where = f"{record.path}: " if record.path is not None else ""
+        raise DataFileError(f"{where}{record.where(i)} column '{column}' is {sensor_domain_message(float(y[i]), domain)}")
 
 
 def check_log_output(path, option: str = "--out") -> Path:

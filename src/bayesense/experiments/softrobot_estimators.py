@@ -52,7 +52,7 @@ import numpy as np
 import torch
 
 from ..checks import as_int, check_seed, is_finite_real, is_real, real_array
-from ..errors import ConfigError, InsufficientDataError, NonFiniteError, ShapeError
+from ..errors import ConfigError, InsufficientDataError, NonFiniteError, OutOfDomainError, ShapeError
 from ..filters import GPConditional, Linearization, Linearized, StateSpaceModel, step
 from ..filters.particle import ParticleBelief, pf_step
 from ..filters.resampling import get_resampler
@@ -123,10 +123,18 @@ class Stream:
 
 
 class Estimator:
-    """Common shell: :meth:`run` validates a record once, then times every streaming step."""
+    """Common shell: :meth:`run` validates a record once, then times every streaming step.
+
+    Attributes:
+        pressure_range_kpa: the models' trained pressure range; ``run`` refuses a record outside it.
+        sensor_domain_v: the sensor voltages ``run`` accepts (``SoftRobotModels.sensor_domain_v``).
+            Both are set by :func:`make_estimator`; ``None`` leaves that check off.
+    """
 
     name: str = ""
     probabilistic: bool = False
+    pressure_range_kpa: tuple[float, float] | None = None
+    sensor_domain_v: tuple[float, float] | None = None
 
     def stream(self) -> Stream:  # pragma: no cover - every estimator overrides it
         raise NotImplementedError
@@ -140,8 +148,16 @@ class Estimator:
 
         Returns:
             :class:`Estimate` with ``step_ms`` measured per streaming step.
+
+        Raises:
+            ShapeError, NonFiniteError, InsufficientDataError: a malformed record.
+            OutOfDomainError: a pressure outside :attr:`pressure_range_kpa` or a voltage outside
+                :attr:`sensor_domain_v` (refused, not clipped).
         """
         u, y = validate_record(pressure_kpa, sensor_v)
+        if self.pressure_range_kpa is not None:
+            check_trained_range(u, self.pressure_range_kpa, "pressure_kpa")
+        check_sensor_domain(y, self.sensor_domain_v, "sensor_v")
         s = self.stream()
         T = u.size
         mean = np.empty(T)
@@ -176,6 +192,38 @@ def validate_record(pressure_kpa, sensor_v, min_len: int = 3) -> tuple[np.ndarra
         if not np.all(np.isfinite(a)):
             raise NonFiniteError(f"{name} holds NaN/inf (first at index {int(np.flatnonzero(~np.isfinite(a))[0])})")
     return u, y
+
+
+def check_trained_range(u: np.ndarray, trained_range, name: str) -> None:
+    """Raise :class:`OutOfDomainError` naming the first sample of ``u`` (kPa) outside ``(lo, hi)``."""
+    lo, hi = trained_range
+    if u.min() < lo:
+        i = int(np.argmin(u))
+        raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is below the trained range {lo:g}-{hi:g} kPa "
+                               "(pressures must be >= 0)")
+    if u.max() > hi:
+        i = int(np.argmax(u))
+        raise OutOfDomainError(f"{name}[{i}] = {u[i]:g} kPa is above the trained range {lo:g}-{hi:g} kPa; "
+                               "the models are not trained there (refused, not clipped)")
+
+
+def sensor_domain_message(value: float, domain: tuple[float, float]) -> str:
+    """Why a sensor reading is refused, and what was expected (shared by every entry point)."""
+    lo, hi = domain
+    hint = " (a reading in mV? the models take volts)" if 1e3 * lo <= abs(value) <= 1e3 * hi else ""
+    return (f"{value:.6g} V, outside the {lo:.4g}-{hi:.4g} V the sensor models accept (their training "
+            f"range widened by its span on each side){hint}; this is another sensor, unit or wiring")
+
+
+def check_sensor_domain(y: np.ndarray, domain, name: str) -> None:
+    """Raise :class:`OutOfDomainError` naming the first voltage of ``y`` outside ``domain`` (``None``: no check)."""
+    if domain is None or y.size == 0:
+        return
+    lo, hi = domain
+    bad = np.flatnonzero((y < lo) | (y > hi))
+    if bad.size:
+        i = int(bad[0])
+        raise OutOfDomainError(f"{name}[{i}] = {sensor_domain_message(float(y[i]), domain)}")
 
 
 # ------------------------------------------------------------------------------------------------
@@ -655,16 +703,21 @@ def make_estimator(name: str, models, *, seed: int | None = None, config: DBNCon
         raise ConfigError(f"seed must be an integer or None, got {seed!r}")
     cfg = config if config is not None else models.dbn_config
     if name == "polyfit":
-        return PolyFitEstimator(models.polyfit)
-    if name == "rnn":
-        return RNNEstimator(models.rnn)
-    if name == "ss-ekf":
-        return SSEKF(models.ss_transition_gp, models.ss_sensor_gp, cfg.x0_sd_deg)
-    if name == "gpr-dbn":
-        return GPRDBNForward(models.actuator_gp, models.sensor_gp, cfg)
-    if name == "gpr-ekf":
-        return GPREKF(models.actuator_gp, models.sensor_gp, cfg)
-    if seed is None:
+        est = PolyFitEstimator(models.polyfit)
+    elif name == "rnn":
+        est = RNNEstimator(models.rnn)
+    elif name == "ss-ekf":
+        est = SSEKF(models.ss_transition_gp, models.ss_sensor_gp, cfg.x0_sd_deg)
+    elif name == "gpr-dbn":
+        est = GPRDBNForward(models.actuator_gp, models.sensor_gp, cfg)
+    elif name == "gpr-ekf":
+        est = GPREKF(models.actuator_gp, models.sensor_gp, cfg)
+    elif seed is None:
         raise ConfigError("vai-pf is a particle filter: give it an integer seed (randomness is explicit)")
-    return VaIPF(models.actuator_cvae, models.sensor_cvae, cfg, seed,
-                 increment=getattr(models, "cvae_target", "increment") == "increment")
+    else:
+        est = VaIPF(models.actuator_cvae, models.sensor_cvae, cfg, seed,
+                    increment=getattr(models, "cvae_target", "increment") == "increment")
+    # run() refuses records outside what the models were trained on, as the other entry points do
+    est.pressure_range_kpa = getattr(models, "pressure_range_kpa", None)
+    est.sensor_domain_v = getattr(models, "sensor_domain_v", None)
+    return est

@@ -309,6 +309,8 @@ class CVAE(nn.Module):
     Attributes:
         config: :class:`CVAEConfig`.
         fit_info: :class:`CVAEFitInfo` of the run that produced it (``None`` if unknown).
+        meta: free JSON-serializable annotations saved with the model (e.g. the role a model plays
+            in a larger experiment, as the soft-robot DBN's ``{"role": "sensor"}``); ``{}`` if none.
     """
 
     def __init__(
@@ -329,6 +331,7 @@ class CVAE(nn.Module):
         for name, v, d in (("s_mean", s_mean, S), ("s_scale", s_scale, S), ("t_mean", t_mean, T), ("t_scale", t_scale, T)):
             self.register_buffer(name, torch.as_tensor(v, dtype=_STD_DTYPE).reshape(d).clone())
         self.fit_info: CVAEFitInfo | None = None
+        self.meta: dict = {}
 
     # ---- standardized-space internals (also used by training) ----------------------------
 
@@ -974,10 +977,16 @@ def save_cvae(model: CVAE, path: str | os.PathLike) -> None:
     """Write ``model`` to ``path``: safetensors tensors + JSON header (format ``bayesense.cvae`` v1).
 
     Atomic (temporary file, then rename); never pickles. The header holds the config, the fit
-    record and a SHA-256 of the tensors, so a corrupted file is detected on load.
+    record, ``model.meta`` and a SHA-256 of the tensors, so a corrupted file is detected on load.
+
+    Raises:
+        ConfigError: not a CVAE, or ``model.meta`` is not a JSON object.
     """
     if not isinstance(model, CVAE):
         raise ConfigError(f"save_cvae expects a CVAE, got {type(model).__name__}")
+    extra = getattr(model, "meta", {})
+    if not isinstance(extra, dict):
+        raise ConfigError(f"CVAE.meta must be a dict of JSON values, got {type(extra).__name__}")
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
     meta = {
         "format": CVAE_FORMAT,
@@ -986,6 +995,8 @@ def save_cvae(model: CVAE, path: str | os.PathLike) -> None:
         "fit_info": model.fit_info.to_json() if model.fit_info is not None else None,
         "sha256": _digest(tensors),
     }
+    if extra:
+        meta["meta"] = extra
     write_bundle(path, tensors, meta)
 
 
@@ -1041,4 +1052,8 @@ def load_cvae(path: str | os.PathLike) -> CVAE:
             model.fit_info = CVAEFitInfo.from_json(fi)
         except (TypeError, ValueError, AttributeError) as exc:
             raise ModelFileError(f"{path}: the fit record in the header is invalid ({exc})") from exc
+    extra = meta.get("meta", {})
+    if not isinstance(extra, dict):
+        raise ModelFileError(f"{path}: the header's 'meta' must be an object, got {type(extra).__name__}")
+    model.meta = dict(extra)
     return model
