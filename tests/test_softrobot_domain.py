@@ -183,3 +183,57 @@ def test_a_bad_recorded_range_is_refused(tmp_path, bad):
     (d / "models.json").write_text(json.dumps(m))
     with pytest.raises(ModelFileError, match="info.sensor_range_v must be"):
         S.load_models(d)
+
+
+def test_filter_log_reports_nan_as_non_finite(models, rec):
+    """NaN is a non-finite value, not a voltage outside the domain (a review found the wrong error)."""
+    from bayesense.errors import NonFiniteError
+
+    y = rec.sensor_v.copy()
+    y[4] = float("nan")
+    with pytest.raises(NonFiniteError, match="sensor_v holds NaN/inf"):
+        S.filter_log(models, SD.Record(rec.pressure_kpa, y, None, 0.04), methods=("polyfit",))
+
+
+def test_save_models_does_not_change_the_models(models, tmp_path):
+    c = load_cvae(S.packaged_model_dir() / "actuator_cvae.safetensors")
+    c.meta = {}
+    S.save_models(S.SoftRobotModels(**{**models.__dict__, "actuator_cvae": c}), tmp_path / "m")
+    assert c.meta == {}  # stamped in the file only
+    assert load_cvae(tmp_path / "m" / "actuator_cvae.safetensors").meta == {"experiment": "softrobot", "role": "actuator"}
+
+
+@pytest.mark.parametrize("case, phrase", [("same", "same CVAE object"), ("list", "meta must be a dict"),
+                                          ("missing", None)])
+def test_save_models_cvae_meta_cases(models, tmp_path, case, phrase):
+    c = load_cvae(S.packaged_model_dir() / "sensor_cvae.safetensors")
+    if case == "same":
+        m = S.SoftRobotModels(**{**models.__dict__, "actuator_cvae": c, "sensor_cvae": c})
+    elif case == "list":
+        c.meta = ["sensor"]
+        m = S.SoftRobotModels(**{**models.__dict__, "sensor_cvae": c})
+    else:  # an object without the attribute (made before it existed): treated as unannotated
+        del c.meta
+        m = S.SoftRobotModels(**{**models.__dict__, "sensor_cvae": c})
+    if phrase is None:
+        S.save_models(m, tmp_path / "m")
+        assert load_cvae(tmp_path / "m" / "sensor_cvae.safetensors").meta["role"] == "sensor"
+    else:
+        with pytest.raises(ConfigError, match=phrase):
+            S.save_models(m, tmp_path / "m")
+        assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize("col", ["sensor_v", "pressure_kpa", "camera_deg"])
+def test_training_on_a_constant_column_is_refused_before_fitting(col):
+    """A constant column leaves nothing to learn and no range to check inputs against (a review
+    found a constant sensor column gave models that saved but did not load)."""
+    from bayesense.errors import InsufficientDataError
+
+    r = PN.run(PD.test_signals()["test1"][:1500], 0.0, seed=0)
+    cols = {"pressure_kpa": r.pressure_kpa, "sensor_v": r.sensor_v, "camera_deg": r.camera_deg}
+    cols[col] = np.full_like(cols[col], 0.025 if col == "sensor_v" else 10.0)
+    data = SD.split_record(SD.Record(cols["pressure_kpa"], cols["sensor_v"], cols["camera_deg"], 0.04), 0.2,
+                           {"kind": "memory"})
+    with pytest.raises(InsufficientDataError, match=f"{col} column is constant"):
+        S.train_models(0, S.TrainConfig(max_samples=1000), data=data)

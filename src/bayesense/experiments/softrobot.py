@@ -520,6 +520,11 @@ def train_models(seed: int = 0, config: TrainConfig | None = None,
     if cfg.max_samples is not None:
         train = train.segment(0, min(len(train), int(cfg.max_samples)))
         valid = valid.segment(0, min(len(valid), max(int(cfg.max_samples) // 4, 200)))
+    for col, unit in (("pressure_kpa", "kPa"), ("sensor_v", "V"), ("camera_deg", "deg")):
+        a = getattr(train, col)
+        if float(np.ptp(a)) <= 0:  # nothing to learn from, and no range to check later inputs against
+            raise InsufficientDataError(f"the training data's {col} column is constant ({a[0]:g} {unit}) over its "
+                                        f"{len(train)} training rows; the models need it to vary")
     # regression calibration of the sensor models' noisy angle inputs (errors in variables)
     cam_sd = camera_noise_sd(train.camera_deg)
     xs_train, den = denoise_labels(train.camera_deg, cam_sd)
@@ -648,16 +653,27 @@ def check_models_output(out_dir, inputs=(), option: str = "--out") -> Path:
                             inputs)
 
 
-def _with_role(cvae: CVAE, slot: str) -> CVAE:
-    """The CVAE, its ``meta`` stamped with the role of its slot (``"actuator"``/``"sensor"``), so that
-    loading can tell a swapped file (the two have the same sizes). A CVAE stamped with the other
-    role is refused: the models object holds them swapped."""
-    role = slot.removesuffix("_cvae")
-    got = cvae.meta.get("role", role)
-    if got != role:
-        raise ConfigError(f"models.{slot} is the {got!r} CVAE; it must be the {role!r} one (the two are swapped)")
-    cvae.meta = {**cvae.meta, "experiment": EXPERIMENT, "role": role}
-    return cvae
+def _cvae_metas(models: SoftRobotModels) -> dict[str, dict]:
+    """Each CVAE's ``meta`` stamped with the role of its slot (``"actuator"``/``"sensor"``), so that
+    loading can tell a swapped file (the two have the same sizes). The models are not changed.
+
+    Raises:
+        ConfigError: a CVAE already stamped with the other role (the two are swapped), one object
+            in both slots, or a ``meta`` that is not a dict.
+    """
+    if models.actuator_cvae is models.sensor_cvae:
+        raise ConfigError("models.actuator_cvae and models.sensor_cvae are the same CVAE object; each role needs its own")
+    out = {}
+    for slot in ("actuator_cvae", "sensor_cvae"):
+        role = slot.removesuffix("_cvae")
+        meta = getattr(getattr(models, slot), "meta", {})
+        if not isinstance(meta, dict):
+            raise ConfigError(f"models.{slot}.meta must be a dict of JSON values, got {type(meta).__name__}")
+        got = meta.get("role", role)
+        if got != role:
+            raise ConfigError(f"models.{slot} is the {got!r} CVAE; it must be the {role!r} one (the two are swapped)")
+        out[slot] = {**meta, "experiment": EXPERIMENT, "role": role}
+    return out
 
 
 def save_models(models: SoftRobotModels, out_dir) -> Path:
@@ -677,6 +693,7 @@ def save_models(models: SoftRobotModels, out_dir) -> Path:
     from ..outputs import install
 
     _check_models(models)
+    metas = _cvae_metas(models)
     out = check_models_output(out_dir, option="model folder")
     exists = out.is_dir()
     parent = out.parent if str(out.parent) else Path(".")
@@ -689,8 +706,8 @@ def save_models(models: SoftRobotModels, out_dir) -> Path:
         save(models.sensor_gp, stage / _FILES["sensor_gp"])
         save(models.ss_transition_gp, stage / _FILES["ss_transition_gp"])
         save(models.ss_sensor_gp, stage / _FILES["ss_sensor_gp"])
-        for k in ("actuator_cvae", "sensor_cvae"):
-            save_cvae(_with_role(getattr(models, k), k), stage / _FILES[k])
+        for k, meta in metas.items():
+            save_cvae(getattr(models, k), stage / _FILES[k], meta=meta)
         save_polyfit(models.polyfit, stage / _FILES["polyfit"])
         save_rnn(models.rnn, stage / _FILES["rnn"])
         manifest = {"format": MODELS_FORMAT, "format_version": MODELS_FORMAT_VERSION, "experiment": EXPERIMENT,

@@ -329,7 +329,7 @@ def check_sensor_column(record: Record, domain, column: str = "sensor_v") -> Non
     if domain is None:
         return
     y = record.sensor_v
-    bad = np.flatnonzero(~((y >= domain[0]) & (y <= domain[1])))  # NaN is outside every range
+    bad = np.flatnonzero(np.isfinite(y) & ~((y >= domain[0]) & (y <= domain[1])))  # NaN: validate_record's
     if bad.size:
         i = int(bad[0])
         where = f"{record.path}: " if record.path is not None else ""

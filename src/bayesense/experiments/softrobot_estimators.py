@@ -3,7 +3,10 @@ r"""The six state estimators of paper 001 (Table I) on one interface.
 Every estimator maps a record of nominal pressures :math:`u_{0:T-1}` (kPa) and sensor voltages
 :math:`y_{0:T-1}` (V) to estimates of the bending angle :math:`x_{0:T-1}` (deg), step by step:
 ``make_estimator(name, models).run(pressure_kpa, sensor_v) -> Estimate(mean, var, step_ms)``, or
-one sample at a time through ``.stream().step(u_t, y_t) -> (mean, var)``.
+one sample at a time through ``.stream().step(u_t, y_t) -> (mean, var)``. ``run`` checks its
+record (shape, finiteness, the models' trained pressure range and sensor domain); a stream's
+``step`` is the bare filter and checks nothing: :class:`bayesense.api.SoftRobotEstimator` is the
+checked streaming form (a refused step leaves it as it was).
 
 Timing convention (the rig's, :mod:`bayesense.sim.pneunet`): the readings at tick ``t`` (sensor,
 camera, truth) are taken just before the command ``u_t`` is applied, so :math:`x_t` depends on

@@ -973,22 +973,23 @@ def _digest(tensors: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
-def save_cvae(model: CVAE, path: str | os.PathLike) -> None:
+def save_cvae(model: CVAE, path: str | os.PathLike, *, meta: dict | None = None) -> None:
     """Write ``model`` to ``path``: safetensors tensors + JSON header (format ``bayesense.cvae`` v1).
 
     Atomic (temporary file, then rename); never pickles. The header holds the config, the fit
-    record, ``model.meta`` and a SHA-256 of the tensors, so a corrupted file is detected on load.
+    record, the annotations (``meta``, default ``model.meta``) and a SHA-256 of the tensors, so a
+    corrupted file is detected on load.
 
     Raises:
-        ConfigError: not a CVAE, or ``model.meta`` is not a JSON object.
+        ConfigError: not a CVAE, or the annotations are not a dict of JSON values.
     """
     if not isinstance(model, CVAE):
         raise ConfigError(f"save_cvae expects a CVAE, got {type(model).__name__}")
-    extra = getattr(model, "meta", {})
+    extra = getattr(model, "meta", {}) if meta is None else meta
     if not isinstance(extra, dict):
         raise ConfigError(f"CVAE.meta must be a dict of JSON values, got {type(extra).__name__}")
     tensors = {k: v.detach().contiguous() for k, v in model.state_dict().items()}
-    meta = {
+    header = {
         "format": CVAE_FORMAT,
         "format_version": CVAE_FORMAT_VERSION,
         "config": model.config.to_json(),
@@ -996,8 +997,8 @@ def save_cvae(model: CVAE, path: str | os.PathLike) -> None:
         "sha256": _digest(tensors),
     }
     if extra:
-        meta["meta"] = extra
-    write_bundle(path, tensors, meta)
+        header["meta"] = extra
+    write_bundle(path, tensors, header)
 
 
 def load_cvae(path: str | os.PathLike) -> CVAE:
