@@ -2,12 +2,17 @@
 
     python benchmarks/viscosity_unseen.py [--model DIR] [--strategies active,random,frequency]
                                           [--seeds 9001,9002] [--viscosities 2,5,...]
-                                          [--out out/viscosity_unseen.json]
+                                          [--out out/viscosity_unseen.json] [--density mix|line]
 
 Glycerol–water mixes at 2, 5, 15, 30, 60, 250, 600 cSt (densities from the Dow table) plus the
 training viscosities 1, 120 and 1200 cSt (``--viscosities`` for others), 20 steps each, one run per
 seed; prints per strategy the
 MSE of the final posterior mean (log10 cSt), the 95 % interval coverage and every run's error.
+
+``--density line`` runs the same bottles with the density the sensor model implicitly assumes
+instead: interpolated in θ = log10 cSt through the three training liquids (water 998, motor oil
+875, glycerine 1260 kg/m³). Comparing the two isolates the density confound (the fill height of
+the 160 g contents sets the slosh mode, and the model has no density input).
 """
 
 from __future__ import annotations
@@ -22,8 +27,16 @@ import numpy as np
 import torch
 
 from bayesense.experiments import viscosity as V
+from bayesense.sim.bottle import TRAINING_LIQUIDS
 
 VISCOSITIES = (2, 5, 15, 30, 60, 250, 600, 1, 120, 1200)
+
+
+def line_density(viscosity_cst: float) -> float:
+    """The density on the training liquids' line, piecewise linear in log10 cSt (clamped at the ends)."""
+    th = [math.log10(liq.viscosity_cst) for liq in TRAINING_LIQUIDS]
+    rho = [liq.density_kg_m3 for liq in TRAINING_LIQUIDS]
+    return float(np.interp(math.log10(viscosity_cst), th, rho))
 
 
 def main() -> None:
@@ -35,6 +48,8 @@ def main() -> None:
                     help="comma-separated viscosities (cSt) to run")
     ap.add_argument("--steps", type=int, default=20)
     ap.add_argument("--out", default="out/viscosity_unseen.json")
+    ap.add_argument("--density", choices=("mix", "line"), default="mix",
+                    help="mix: glycerol-water densities (the default bottles); line: the training liquids' line")
     a = ap.parse_args()
     torch.set_num_threads(1)
     gp = V.load_sensor_model(a.model)
@@ -46,14 +61,15 @@ def main() -> None:
         t0 = time.time()
         for c in viscosities:
             for sd in seeds:
-                r = V.run_estimation(gp, c, strat, a.steps, sd * 7 + int(c), time_cap_s=0.3)
+                rho = line_density(c) if a.density == "line" else None
+                r = V.run_estimation(gp, c, strat, a.steps, sd * 7 + int(c), time_cap_s=0.3, density_kg_m3=rho)
                 err = r.final.mean - r.true_log10_cst
                 sdv = math.sqrt(r.final.variance)
                 rows.append({"viscosity_cst": c, "seed": sd, "error": err, "sd": sdv,
                              "covered": abs(err) <= 1.959964 * sdv})
         e = np.array([r["error"] for r in rows])
         cov = float(np.mean([r["covered"] for r in rows]))
-        result[strat] = {"mse_final": float(np.mean(e**2)), "coverage_95": cov, "runs": rows}
+        result[strat] = {"mse_final": float(np.mean(e**2)), "coverage_95": cov, "density": a.density, "runs": rows}
         print(f"{strat}: MSE {np.mean(e**2):.3f}  coverage {cov:.2f}  ({len(rows)} runs, {time.time() - t0:.0f} s)")
         for c in viscosities:
             sel = [r for r in rows if r["viscosity_cst"] == c]

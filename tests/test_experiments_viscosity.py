@@ -199,6 +199,28 @@ def test_run_bad_input(gp, kw, error):
         V.run_estimation(gp, **args)
 
 
+def test_run_with_a_given_density(gp):
+    """``density_kg_m3`` sets the bottle's liquid: the built-in 30 cSt mix's own density gives the
+    default run exactly; another density moves the slosh mode and so the observations."""
+    from bayesense.sim.bottle import MIX_30
+
+    key = lambda r: [(s.frequency_hz, s.angle_deg, s.mean, s.variance) for s in r.steps]  # noqa: E731
+    base = V.run_estimation(gp, 30.0, "random", 3, seed=5)
+    same = V.run_estimation(gp, 30.0, "random", 3, seed=5, density_kg_m3=MIX_30.density_kg_m3)
+    assert key(same) == key(base) and same.true_log10_cst == base.true_log10_cst
+    light = V.run_estimation(gp, 30.0, "random", 3, seed=5, density_kg_m3=900.0)
+    assert [s.frequency_hz for s in light.steps] == [s.frequency_hz for s in base.steps]  # same random actions
+    assert [s.mean for s in light.steps] != [s.mean for s in base.steps]
+
+
+@pytest.mark.parametrize("rho", [float("nan"), -1.0, 0.0, "heavy", 50.0])
+def test_run_refuses_a_bad_density_before_shaking(gp, rho):
+    seen = []
+    with pytest.raises(OutOfDomainError, match="density|fills"):
+        V.run_estimation(gp, 30.0, "random", 2, seed=1, density_kg_m3=rho, on_step=seen.append)
+    assert seen == []
+
+
 def test_run_refuses_a_model_of_another_experiment():
     with pytest.raises(ModelFileError, match="softrobot"):
         V.run_estimation(foreign_gp(), 30.0, "random", 2)

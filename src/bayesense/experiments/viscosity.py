@@ -825,11 +825,15 @@ def run_estimation(
     on_step: Callable[[StepRecord], None] | None = None,
     keep_signals: bool = False,
     rig=None,
+    density_kg_m3: float | None = None,
 ) -> RunResult:
     """One run on a simulated bottle of ``viscosity_cst``: select → shake → features → update.
 
     Args:
         gp: the sensor model. viscosity_cst: the bottle's true viscosity (cSt, > 0).
+        density_kg_m3: the liquid's density (sets the 160 g fill height, hence the slosh mode);
+            default: the built-in liquid of that viscosity, else a glycerol–water mix
+            (:func:`bayesense.sim.bottle.liquid_from_viscosity`).
         strategy: "active", "random", "grid" or "frequency". steps: number of steps (≥ 1).
         seed: seeds the rig (grasp, noise) and the random strategy.
         prior: ``(mean, variance)`` of θ = log10 cSt. time_cap_s: active-search cap per step.
@@ -850,8 +854,13 @@ def run_estimation(
     strat = make_strategy(strategy, box, model_first_action(gp), steps, gp=gp,
                           **({"time_cap_s": time_cap_s, "objective_factory": lambda _b: rb.objective()}
                              if strategy == "active" else {}))
+    liquid = viscosity_cst
+    if density_kg_m3 is not None:
+        from ..sim.bottle import Liquid
+
+        liquid = Liquid(f"{viscosity_cst:g} cSt at {density_kg_m3!r} kg/m³", viscosity_cst, density_kg_m3)
     rig = rig or BottleRig()
-    session = BottleSession(rig, viscosity_cst, np.random.default_rng(seed))
+    session = BottleSession(rig, liquid, np.random.default_rng(seed))
     gen = torch.Generator().manual_seed(seed)
     records = []
     for t in range(1, steps + 1):
