@@ -152,8 +152,8 @@ MIN_SAMPLES = 10  # 0.4 s at 25 Hz: the shortest record the estimators accept
 ROBUSTNESS_SEED_OFFSET = 5000  # benchmark's random sequences: calibration_signals(seed + 5000), never the calibration seed
 SAMPLE_RATE_HZ = 25.0
 # SoftRobotModels.sensor_domain_v: how far (in spans of the training data's sensor range) a reading may
-# lie outside that range. The test signals reach 0.6 % of the span below it (the +5 kPa offset,
-# drift, noise); a reading in mV instead of V lies ~1000 spans out.
+# lie outside that range. The test signals reach about 1 % of the span below it (rig seeds 0-59; the +5 kPa offset,
+# drift, noise); a reading in mV instead of V lies thousands of spans out.
 SENSOR_MARGIN_SPANS = 1.0
 
 # Paper 001, Table I: nRMSE % mean (std)
