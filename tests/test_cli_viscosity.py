@@ -93,6 +93,10 @@ def assert_one_error_line(rc, err, *needles):
     (["--viscosity", "30", "--rate", "25"], "--rate"),
     (["--observations", "x.csv", "--steps", "2", "--strategy", "grid"], "--strategy, --steps do not apply"),
     (["--observations", "x.csv", "--seed", "3"], "--seed does not apply"),
+    (["--observations", "x.csv", "--density", "900"], "--density does not apply"),
+    (["--viscosity", "30", "--density", "nan"], "density must be a finite number > 0"),
+    (["--viscosity", "30", "--density", "-1"], "density must be a finite number > 0"),
+    (["--viscosity", "30", "--density", "50"], "the contents must fit"),
     (["--viscosity", "30", "--json", "/dev/null"], "not a regular file"),
     (["--viscosity", "30", "--json", "/proc/x/y.json"], "cannot write into /proc"),
     (["--viscosity", "30", "--report", "/proc/x/r"], "cannot write into /proc"),
@@ -103,7 +107,7 @@ def test_estimate_bad_options(capsys, model_dir, args, needle):
 
 
 @pytest.mark.parametrize("args", [["--viscosity", "0"], ["--viscosity", "nan"], ["--viscosity", "30", "--steps", "0"],
-                                  ["--viscosity", "30", "--strategy", "bogus"]])
+                                  ["--viscosity", "30", "--strategy", "bogus"], ["--viscosity", "30", "--density", "0"]])
 def test_estimate_validates_before_loading_the_default_model(capsys, args):
     """Without --model the default model may not exist yet (it would be trained): check first."""
     rc, _, err = run(capsys, "viscosity", "estimate", *args)
@@ -251,6 +255,21 @@ def test_estimate_json_equals_the_library_run(capsys, model_dir, tmp_path):
             assert a[k] == b[k]
     assert got["prior"] == {"mean": 1.0, "variance": 0.5}
     assert (tmp_path / "rep" / "index.html").exists()
+
+
+def test_estimate_density_sets_the_bottle_and_is_recorded(capsys, model_dir, tmp_path):
+    """--density gives the library's run with that density; the JSON records the bottle's density
+    (the built-in liquid's without the option)."""
+    gp = V.load_sensor_model(model_dir)
+    for extra, rho in (([], 1195.0), (["--density", "911"], 911.0)):
+        out = tmp_path / f"d{len(extra)}.json"
+        rc, _, err = run(capsys, "viscosity", "estimate", "--viscosity", "30", "--steps", "3", "--strategy", "random",
+                         "--seed", "2", "--model", str(model_dir), "--json", str(out), *extra)
+        assert rc == 0, err
+        got = json.loads(out.read_text())
+        assert got["density_kg_m3"] == rho
+        ref = V.run_estimation(gp, 30.0, "random", 3, 2, density_kg_m3=float(extra[1]) if extra else None).to_json()
+        assert [r["mean"] for r in got["steps"]] == [r["mean"] for r in ref["steps"]]
 
 
 def test_outputs_never_replace_what_bayesense_did_not_write(capsys, model_dir, tmp_path):

@@ -160,6 +160,10 @@ def viscosity_estimate(
     viscosity: float = typer.Option(None, "--viscosity", help="Kinematic viscosity of the simulated bottle's "
                                     "liquid, in cSt: 0.1 … 10000 (θ = log10 cSt in [-1, 4]); trained on 1, 120, "
                                     "1200."),
+    density: float = typer.Option(None, "--density", help="Density of the simulated bottle's liquid, in kg/m³ (> 0; "
+                                  "it sets the 160 g fill height, hence the slosh mode, which the model does not "
+                                  "see). Default: the paper's liquid of that viscosity, else a glycerol-water mix. "
+                                  "Simulated runs only."),
     strategy: str = typer.Option(None, "--strategy", help="How each next action is chosen: active (maximize the "
                                  "mutual information, default), random (uniform over the box), grid (a grid "
                                  "visited over the run) or frequency (a frequency sweep at 0°). Simulated runs only."),
@@ -200,13 +204,14 @@ def viscosity_estimate(
         steps = 20 if steps is None else steps
         seed = 0 if seed is None else seed
         V.check_run_options(viscosity, strategy, steps, (prior_mean, prior_var))
+        V.check_liquid(viscosity, density)
         if time_cap_ms is not None and strategy != "active":
             raise ConfigError(f"--time-cap-ms caps the active strategy's search; the {strategy} strategy has none")
         time_cap_s = check_time_cap(500.0 if time_cap_ms is None else time_cap_ms, "--time-cap-ms", "ms",
                                     positive=True) / 1e3
     else:
         given = [n for n, v in (("--strategy", strategy), ("--steps", steps), ("--seed", seed),
-                                ("--time-cap-ms", time_cap_ms)) if v is not None]
+                                ("--time-cap-ms", time_cap_ms), ("--density", density)) if v is not None]
         if given:
             raise ConfigError(f"{', '.join(given)} {'does' if len(given) == 1 else 'do'} not apply to --observations "
                               "(the logged steps are the run)")
@@ -239,12 +244,13 @@ def viscosity_estimate(
                                        columns={"rate_hz": rate} if rate is not None else None)
         else:
             res = V.run_estimation(gp, viscosity, strategy=strategy, steps=steps, seed=seed,
-                                   prior=(prior_mean, prior_var), time_cap_s=time_cap_s, on_step=on_step)
+                                   prior=(prior_mean, prior_var), time_cap_s=time_cap_s, on_step=on_step,
+                                   density_kg_m3=density)
     except KeyboardInterrupt:  # keep the steps already made (Ctrl-C on a long run)
         if json_out is not None and done:
             part = V.RunResult("logged" if observations is not None else strategy,
                                None if viscosity is None else math.log10(viscosity), (prior_mean, prior_var),
-                               done, seed)
+                               done, seed, None if viscosity is None else V.check_liquid(viscosity, density).density_kg_m3)
             _write_json(json_out, {**part.to_json(), "interrupted_after_step": done[-1].step})
         raise
     for r in res.steps:
@@ -256,7 +262,8 @@ def viscosity_estimate(
     if report is not None:
         from .report import viscosity_run_report
 
-        p = viscosity_run_report(report, res, config={"viscosity_cst": viscosity, "strategy": strategy,
+        p = viscosity_run_report(report, res, config={"viscosity_cst": viscosity, "density_kg_m3": res.density_kg_m3,
+                                                      "strategy": strategy,
                                                       "steps": steps, "seed": seed, "model": str(model or "default"),
                                                       "observations": None if observations is None else str(observations)})
         console.print(f"report: {p}", markup=False, highlight=False)

@@ -679,6 +679,7 @@ class RunResult:
     prior: tuple[float, float]
     steps: list[StepRecord]
     seed: int | None = None
+    density_kg_m3: float | None = None  # the simulated bottle's liquid (None: logged data)
 
     def to_json(self) -> dict:
         keys = ("step", "frequency_hz", "angle_deg", "mean", "variance", "select_ms", "update_ms",
@@ -686,6 +687,7 @@ class RunResult:
         return {
             "strategy": self.strategy,
             "true_log10_cst": self.true_log10_cst,
+            "density_kg_m3": self.density_kg_m3,
             "prior": {"mean": self.prior[0], "variance": self.prior[1]},
             "seed": self.seed,
             "steps": [{k: getattr(s, k) for k in keys} for s in self.steps],
@@ -849,17 +851,13 @@ def run_estimation(
     _check_callback(on_step)
     if rig is not None and not isinstance(rig, BottleRig):
         raise ConfigError(f"rig must be a bayesense.sim.bottle.BottleRig (or None: the default rig), got {type(rig).__name__}")
+    rig = rig or BottleRig()
+    liquid = check_liquid(viscosity_cst, density_kg_m3, rig)
     box = model_box(gp)
     rb = RunBelief(gp, (pm, pv))
     strat = make_strategy(strategy, box, model_first_action(gp), steps, gp=gp,
                           **({"time_cap_s": time_cap_s, "objective_factory": lambda _b: rb.objective()}
                              if strategy == "active" else {}))
-    liquid = viscosity_cst
-    if density_kg_m3 is not None:
-        from ..sim.bottle import Liquid
-
-        liquid = Liquid(f"{viscosity_cst:g} cSt at {density_kg_m3!r} kg/m³", viscosity_cst, density_kg_m3)
-    rig = rig or BottleRig()
     session = BottleSession(rig, liquid, np.random.default_rng(seed))
     gen = torch.Generator().manual_seed(seed)
     records = []
@@ -889,7 +887,26 @@ def run_estimation(
         records.append(r)
         if on_step is not None:
             on_step(r)
-    return RunResult(strategy, math.log10(viscosity_cst), (pm, pv), records, seed)
+    return RunResult(strategy, math.log10(viscosity_cst), (pm, pv), records, seed, liquid.density_kg_m3)
+
+
+def check_liquid(viscosity_cst: float, density_kg_m3: float | None = None, rig=None):
+    """The simulated bottle's liquid, checked before any work: the built-in liquid of that viscosity
+    or a glycerol–water mix (:func:`bayesense.sim.bottle.liquid_from_viscosity`), or, with
+    ``density_kg_m3``, a liquid of that viscosity and density.
+
+    Raises:
+        OutOfDomainError: a viscosity outside the rig's domain, a density that is not a finite
+            number > 0, or contents that do not fit in the bottle (density too low for 160 g).
+    """
+    from ..sim.bottle import BottleRig, Liquid, _check_fits, liquid_from_viscosity
+
+    if density_kg_m3 is None:
+        liquid = liquid_from_viscosity(viscosity_cst)
+    else:
+        liquid = Liquid(f"{float(viscosity_cst):g} cSt at {density_kg_m3!r} kg/m³", viscosity_cst, density_kg_m3)
+    _check_fits([liquid], (rig or BottleRig()).config)
+    return liquid
 
 
 def _check_callback(on_step) -> None:
