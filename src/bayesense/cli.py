@@ -204,7 +204,7 @@ def viscosity_estimate(
         steps = 20 if steps is None else steps
         seed = 0 if seed is None else seed
         V.check_run_options(viscosity, strategy, steps, (prior_mean, prior_var))
-        V.check_liquid(viscosity, density)
+        liquid = V.check_liquid(viscosity, density)
         if time_cap_ms is not None and strategy != "active":
             raise ConfigError(f"--time-cap-ms caps the active strategy's search; the {strategy} strategy has none")
         time_cap_s = check_time_cap(500.0 if time_cap_ms is None else time_cap_ms, "--time-cap-ms", "ms",
@@ -250,7 +250,7 @@ def viscosity_estimate(
         if json_out is not None and done:
             part = V.RunResult("logged" if observations is not None else strategy,
                                None if viscosity is None else math.log10(viscosity), (prior_mean, prior_var),
-                               done, seed, None if viscosity is None else V.check_liquid(viscosity, density).density_kg_m3)
+                               done, seed, None if observations is not None else liquid.density_kg_m3)
             _write_json(json_out, {**part.to_json(), "interrupted_after_step": done[-1].step})
         raise
     for r in res.steps:

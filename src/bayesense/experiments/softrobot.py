@@ -98,11 +98,10 @@ from .softrobot_estimators import (
     SENSOR_MV_PER_V,
     DBNConfig,
     Estimate,
-    check_sensor_domain,
+    check_trained_range,
     make_estimator,
     validate_record,
 )
-from .softrobot_estimators import check_trained_range as _check_trained_range
 
 __all__ = [
     "EXPERIMENT",
@@ -864,7 +863,7 @@ def validate_nominal_pressure(p, offset_kpa: float = 0.0, trained_range=(P_MIN_K
     r = _as_list(trained_range)
     if not (r is not None and len(r) == 2 and all(is_real(v) and not math.isnan(v) for v in r) and r[0] <= r[1]):
         raise ConfigError(f"trained_range must be (low, high) kPa with low <= high, got {trained_range!r}")
-    _check_trained_range(u, r, name)
+    check_trained_range(u, r, name)
     if not math.isfinite(offset_kpa):
         raise OutOfDomainError(f"offset {offset_kpa} kPa is not finite")
     a = u + offset_kpa
@@ -1239,9 +1238,9 @@ def run_methods(models: SoftRobotModels, pressure_kpa, sensor_v, methods: Sequen
     _check_models(models)
     methods = _check_methods(methods)
     seed = check_seed(seed)
-    u, y = validate_record(pressure_kpa, sensor_v)
-    _check_trained_range(u, models.pressure_range_kpa, "pressure_kpa")  # as evaluate, filter_log and step do
-    check_sensor_domain(y, models.sensor_domain_v, "sensor_v")
+    validate_record(pressure_kpa, sensor_v)
+    # the trained pressure range and the sensor domain: each estimator's run() checks them (make_estimator
+    # gives it the models' ranges), before its first step
     adv = progress or (lambda n=1: None)
     out = {}
     for m in methods:
