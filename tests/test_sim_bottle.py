@@ -559,3 +559,49 @@ def test_run_recording_features():
                                atol=1e-9)
     with pytest.raises(ShapeError):
         run_recording_features(WATER, np.zeros(3), 0)
+
+
+def _reference_rk4(f, phi, sp, cfg, psi0, dpsi0):
+    """The rig's RK4 written plainly: the trajectory evaluated at each stage's time, one call each."""
+    from bayesense.sim.bottle import TANK_ANGLE_SIGN, _pendulum_rhs, wrist_trajectory
+
+    sub, dt = cfg.substeps, 1.0 / (cfg.frame_rate_hz * cfg.substeps)
+    args = (cfg.axis_offset_m, sp.hinge_height_m - cfg.axis_height_m, sp.pendulum_length_m,
+            cfg.gravity_m_s2 / sp.pendulum_length_m, 2.0 * sp.zeta * sp.omega_rad_s)
+
+    def traj(t):
+        return tuple(TANK_ANGLE_SIGN * v for v in wrist_trajectory(t, f, phi, cfg))
+
+    psi, dpsi, t = psi0.copy(), dpsi0.copy(), 0.0
+    out = []
+    for frame in range(cfg.n_settle_frames + cfg.n_frames):
+        if frame >= cfg.n_settle_frames:
+            out.append(psi.copy())
+        for _ in range(sub):
+            qa, qm, qb = traj(t), traj(t + 0.5 * dt), traj(t + dt)
+            k1p, k1v = dpsi, _pendulum_rhs(psi, dpsi, *qa, *args)
+            k2p, k2v = dpsi + 0.5 * dt * k1v, _pendulum_rhs(psi + 0.5 * dt * k1p, dpsi + 0.5 * dt * k1v, *qm, *args)
+            k3p, k3v = dpsi + 0.5 * dt * k2v, _pendulum_rhs(psi + 0.5 * dt * k2p, dpsi + 0.5 * dt * k2v, *qm, *args)
+            k4p, k4v = dpsi + dt * k3v, _pendulum_rhs(psi + dt * k3p, dpsi + dt * k3v, *qb, *args)
+            psi = psi + dt / 6.0 * (k1p + 2 * k2p + 2 * k3p + k4p)
+            dpsi = dpsi + dt / 6.0 * (k1v + 2 * k2v + 2 * k3v + k4v)
+            t += dt
+    return np.stack(out, -1)
+
+
+@pytest.mark.parametrize("kw", [{}, {"substeps": 1}, {"ramp_s": 0.0, "substeps": 3}])
+def test_integration_matches_a_plain_rk4(kw):
+    """_integrate evaluates each frame's trajectory in one call; the slosh angle it gives is that of
+    a plain RK4 that evaluates it at every stage (to rounding)."""
+    from bayesense.sim.bottle import BottleRigConfig, _integrate, _slosh_arrays
+
+    cfg = BottleRigConfig(**kw)
+    rng = np.random.default_rng(3)
+    f, phi = np.array([0.31, 0.74, 1.09]), np.array([-25.0, 3.0, 18.0])
+    sp = _slosh_arrays(np.array([1.0, 30.0, 1200.0]), np.array([998.0, 1194.0, 1260.0]), cfg)
+    psi0, dpsi0 = rng.normal(0, 0.01, 3), rng.normal(0, 0.05, 3)
+    got = _integrate(f, phi, sp, cfg, psi0=psi0.copy(), dpsi0=dpsi0.copy())[0]
+    want = _reference_rk4(f, phi, sp, cfg, psi0, dpsi0)
+    assert got.shape == want.shape == (3, cfg.n_frames)
+    np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
+    assert np.abs(want).max() > 0.01  # the bottle sloshes: the comparison is not of zeros

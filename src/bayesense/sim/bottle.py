@@ -737,22 +737,31 @@ def _integrate(frequency_hz, angle_deg, sp: SloshParameters, cfg: BottleRigConfi
     out = np.empty((6, N, n_rec))
     sgn = TANK_ANGLE_SIGN
 
-    def traj(t):  # tank rotation and its derivatives at time t (s)
+    def traj(t):  # tank rotation and its derivatives at times t (s), (..., 1) against the N actions
         q, dq, ddq = wrist_trajectory(t, f, phi, cfg)
         return sgn * q, sgn * dq, sgn * ddq
 
     args = (XH, ZH, L, w2, c2)
     t = 0.0
-    qa = traj(0.0)
+    qa = tuple(v[0] for v in traj(np.zeros((1, 1))))
+    times = np.empty((2 * sub, 1))
     for frame in range(n_set + n_rec):
         if frame >= n_set:
             j = frame - n_set
             acc = _pendulum_rhs(psi, dpsi, *qa, *args)
             out[0, :, j], out[1, :, j], out[2, :, j] = psi, dpsi, acc
             out[3, :, j], out[4, :, j], out[5, :, j] = qa
-        for _ in range(sub):
-            qm = traj(t + 0.5 * dt)
-            qb = traj(t + dt)
+        # the frame's midpoint and end times, accumulated as the steps below advance, in one
+        # trajectory call (one per step pair cost half of a recording's simulation time)
+        tt = t
+        for k in range(sub):
+            times[2 * k, 0] = tt + 0.5 * dt
+            times[2 * k + 1, 0] = tt + dt
+            tt += dt
+        Q = traj(times)
+        for k in range(sub):
+            qm = (Q[0][2 * k], Q[1][2 * k], Q[2][2 * k])
+            qb = (Q[0][2 * k + 1], Q[1][2 * k + 1], Q[2][2 * k + 1])
             k1p, k1v = dpsi, _pendulum_rhs(psi, dpsi, *qa, *args)
             p2, v2 = psi + 0.5 * dt * k1p, dpsi + 0.5 * dt * k1v
             k2p, k2v = v2, _pendulum_rhs(p2, v2, *qm, *args)
