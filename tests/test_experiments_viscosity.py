@@ -140,6 +140,17 @@ def test_run_equals_hand_updates_on_the_same_recordings(gp):
         m, v = rec.mean, rec.variance
 
 
+@pytest.mark.parametrize("strategy", ["random", "grid", "frequency"])
+def test_planned_runs_record_what_step_by_step_shakes_record(gp, strategy):
+    """A strategy that ignores the belief has its recordings simulated together; they are bitwise
+    those of one shake per step on an identically seeded rig."""
+    run = V.run_estimation(gp, 120.0, strategy, 6, 4)
+    actions = [(s.frequency_hz, s.angle_deg) for s in run.steps]
+    assert len(set(actions)) > 1
+    for rec, x, y in zip(run.steps, actions, record_run(gp, 120.0, actions, 4), strict=True):
+        assert np.array_equal(rec.observation, V.model_observation(gp, y, x).numpy())
+
+
 def test_run_records_and_json(gp):
     seen = []
     run = V.run_estimation(gp, 30.0, "active", 3, seed=0, on_step=seen.append, time_cap_s=math.inf)

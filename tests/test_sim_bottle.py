@@ -605,3 +605,43 @@ def test_integration_matches_a_plain_rk4(kw):
     assert got.shape == want.shape == (3, cfg.n_frames)
     np.testing.assert_allclose(got, want, rtol=1e-12, atol=1e-15)
     assert np.abs(want).max() > 0.01  # the bottle sloshes: the comparison is not of zeros
+
+
+@pytest.mark.parametrize("liquid", [WATER, MIX_30, GLYCERINE])
+def test_shake_many_is_bitwise_a_sequence_of_shakes(liquid):
+    """Known actions simulated together give the recordings (and leave the generator and clock)
+    exactly as one shake() per action does."""
+    rig = BottleRig()
+    acts = [(0.5, 0.0), (0.93, 7.5), (1.1, -25.0), (0.3, 25.0)]
+    one, many = BottleSession(rig, liquid, 11), BottleSession(rig, liquid, 11)
+    want = [one.shake(f, a) for f, a in acts]
+    got = many.shake_many([f for f, _ in acts], [a for _, a in acts])
+    assert len(got) == len(want)
+    for w, g in zip(want, got, strict=True):
+        assert np.array_equal(w.texels, g.texels) and w.texels.any()
+        assert np.array_equal(w.commanded_angle_deg, g.commanded_angle_deg)
+        assert (w.frequency_hz, w.angle_deg) == (g.frequency_hz, g.angle_deg)
+        assert np.array_equal(w.truth.slosh_angle_rad, g.truth.slosh_angle_rad)
+        assert np.array_equal(w.truth.wrench, g.truth.wrench)
+        assert w.truth.slosh == g.truth.slosh
+    assert many.clock_s == one.clock_s
+    assert many.rng.random() == one.rng.random()
+    # and the session goes on as it would have
+    assert np.array_equal(many.shake(0.6, 3.0).texels, one.shake(0.6, 3.0).texels)
+
+
+def test_record_sequence_rejects_bad_input():
+    rig = BottleRig()
+    grasp = rig.new_grasp(0)
+    with pytest.raises(ShapeError):
+        rig.record_sequence(WATER, [0.5, 0.6], [0.0], 0, grasp, [0.0, 8.0])
+    with pytest.raises(ShapeError):
+        rig.record_sequence(WATER, [], [], 0, grasp, [])
+    with pytest.raises(OutOfDomainError):
+        rig.record_sequence(WATER, [0.5, 0.6], [0.0, 0.0], 0, grasp, [0.0, -1.0])
+    with pytest.raises(OutOfDomainError):
+        rig.record_sequence(WATER, [0.5, 2.0], [0.0, 0.0], 0, grasp, [0.0, 8.0])
+    s = BottleSession(rig, WATER, 0)
+    with pytest.raises(ShapeError):
+        s.shake_many([[0.5, 0.6]], [[0.0, 0.0]])
+    assert s.clock_s == 0.0

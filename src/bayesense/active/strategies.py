@@ -15,6 +15,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass, field
+from typing import ClassVar
 
 import torch
 
@@ -67,6 +68,9 @@ class Strategy:
     first_action: tuple[float, ...]
     num_steps: int = 20
     name: str = field(default="base", init=False)
+    # whether select() reads the belief; when not, a run may choose every action before its first
+    # recording (the same actions: the generator is the only other input)
+    adaptive: ClassVar[bool] = False
 
     def __post_init__(self) -> None:
         if not isinstance(self.box, ActionBox):
@@ -152,6 +156,7 @@ class ActiveStrategy(Strategy):
     optimizer_options: dict = field(default_factory=dict)
     objective_factory: object = None  # belief -> objective; default InformationObjective(gp, mean, cov)
     name: str = field(default="active", init=False)
+    adaptive: ClassVar[bool] = True
 
     def __post_init__(self):
         super().__post_init__()

@@ -860,16 +860,24 @@ def run_estimation(
                              if strategy == "active" else {}))
     session = BottleSession(rig, liquid, np.random.default_rng(seed))
     gen = torch.Generator().manual_seed(seed)
+    planned = None
+    if not strat.adaptive:
+        # a strategy that does not read the belief: its actions are known before the first recording,
+        # so the rig simulates them together (bitwise the recordings of one shake() per step, in a
+        # fraction of the time); the loop below still selects, updates and reports step by step
+        planned = [strat.select(t, rb.theta, gen) for t in range(1, steps + 1)]
+        xs = [box.validate(sel.action) for sel in planned]
+        recordings = iter(session.shake_many([float(x[0]) for x in xs], [float(x[1]) for x in xs]))
     records = []
     for t in range(1, steps + 1):
-        sel = strat.select(t, rb.theta, gen)
+        sel = strat.select(t, rb.theta, gen) if planned is None else planned[t - 1]
         x = box.validate(sel.action)
         # the part of the update that needs only the action is done before the shake, as
         # ViscosityEstimator.next_action does on a robot (the recording takes 8 s); same belief to rounding
         t0 = time.perf_counter()
         rb.prepare(x)
         prepare_ms = (time.perf_counter() - t0) * 1e3
-        rec = session.shake(float(x[0]), float(x[1]))
+        rec = session.shake(float(x[0]), float(x[1])) if planned is None else next(recordings)
         # each recording renormalized on its own (per-step renormalization against drift), exactly
         # as the training recordings were (bayesense.sim.bottle_data)
         y = model_observation(gp, features_from_texels(rec.texels, rig.config.frame_rate_hz), x.numpy())

@@ -958,7 +958,7 @@ def _drift(t_abs: np.ndarray, g: dict[str, np.ndarray], cfg: BottleRigConfig) ->
     return 1.0 + creep + wob
 
 
-def _readings(N, shift, t_abs, g: dict[str, np.ndarray], dy, dz, cfg: BottleRigConfig, rng):
+def _readings(N, shift, t_abs, g: dict[str, np.ndarray], dy, dz, cfg: BottleRigConfig, rng, noise=None):
     """Texel counts of the candidate texels.
 
     Args:
@@ -966,6 +966,8 @@ def _readings(N, shift, t_abs, g: dict[str, np.ndarray], dy, dz, cfg: BottleRigC
         t_abs: (n, T) time since the grasp (drift clock).
         g: stacked grasp arrays for these n recordings.
         dy, dz: (n, 6, W, W) texel offsets from the contact centres (mm).
+        rng: draws the sensor noise, (n, T, 6, W, W) float32 standard normals, unless ``noise``
+            gives them.
 
     Returns:
         (n, T, 6, W, W) float32 integer-valued counts in 0..4095 (0 below the threshold).
@@ -983,7 +985,7 @@ def _readings(N, shift, t_abs, g: dict[str, np.ndarray], dy, dz, cfg: BottleRigC
     arg *= peak.astype(f32)[..., None, None]
     arg *= g["texel_gain"].astype(f32)[:, None]
     if cfg.noise_counts > 0:
-        arg += f32(cfg.noise_counts) * rng.standard_normal(size=arg.shape, dtype=f32)
+        arg += f32(cfg.noise_counts) * (rng.standard_normal(size=arg.shape, dtype=f32) if noise is None else noise)
     np.rint(arg, out=arg)
     arg *= arg >= cfg.threshold_counts
     np.minimum(arg, f32(ADC_MAX), out=arg)
@@ -1047,6 +1049,8 @@ class _Batch:
     pad_force: np.ndarray  # (N, T, 6)
     sim: np.ndarray  # (6, N, T)
     slosh: SloshParameters
+    sim_f: np.ndarray  # (N,) the actions
+    sim_phi: np.ndarray
 
 
 class BottleRig:
@@ -1075,30 +1079,48 @@ class BottleRig:
         return (cfg.n_settle_frames + np.arange(cfg.n_frames)) / cfg.frame_rate_hz
 
     def _simulate(self, liquids: list[Liquid], f, phi, grasps: dict[str, np.ndarray], gidx, start_times,
-                  rng: np.random.Generator, chunk: int = 256) -> _Batch:
-        """Physics for all recordings at once, then the texel readings in chunks of ``chunk``."""
+                  rng: np.random.Generator, chunk: int = 256, sequential_draws: bool = False) -> _Batch:
+        """Physics for all recordings at once, then the texel readings in chunks of ``chunk``.
+
+        With ``sequential_draws`` the random numbers are drawn as ``n`` one-recording calls draw
+        them (each recording's initial slosh, then its sensor noise), so the batch is bitwise the
+        same as those calls (the integration and the readings are elementwise over recordings).
+        """
         cfg = self.config
         visc = np.array([liq.viscosity_cst for liq in liquids])
         dens = np.array([liq.density_kg_m3 for liq in liquids])
         sp = _slosh_arrays(visc, dens, cfg)
         n = len(liquids)
-        kick = rng.normal(0.0, cfg.residual_slosh_rad, size=(2, n))
+        W = 2 * cfg.window_half_texels + 1
+        noise = None
+        if sequential_draws:
+            kick = np.empty((2, n))
+            one = (1, cfg.n_frames, N_PADS, W, W)
+            if cfg.noise_counts > 0:
+                noise = np.empty((n, *one[1:]), dtype=np.float32)
+            for i in range(n):
+                kick[:, i:i + 1] = rng.normal(0.0, cfg.residual_slosh_rad, size=(2, 1))
+                if noise is not None:
+                    noise[i:i + 1] = rng.standard_normal(size=one, dtype=np.float32)
+        else:
+            kick = rng.normal(0.0, cfg.residual_slosh_rad, size=(2, n))
         psi0 = -TANK_ANGLE_SIGN * np.deg2rad(np.asarray(phi, float)) + kick[0]
         sim = _integrate(f, phi, sp, cfg, psi0=psi0, dpsi0=kick[1] * sp.omega_rad_s)
         wrench = _wrench(sim, sp, cfg)
         N, shift = _pad_loads(wrench, grasps["pad_force_n"][gidx], cfg)
         index, dy, dz = _texel_layout(grasps["patch_centre"], cfg)  # per grasp
         t_abs = np.asarray(start_times, float)[:, None] + self.frame_times()[None, :]
-        W = 2 * cfg.window_half_texels + 1
         counts = np.empty((n, cfg.n_frames, N_PADS, W, W), dtype=np.float32)
         for lo in range(0, n, chunk):
             hi = min(n, lo + chunk)
             sel = gidx[lo:hi]
             g = {k: v[sel] for k, v in grasps.items()}
-            counts[lo:hi] = _readings(N[lo:hi], shift[lo:hi], t_abs[lo:hi], g, dy[sel], dz[sel], cfg, rng)
+            counts[lo:hi] = _readings(N[lo:hi], shift[lo:hi], t_abs[lo:hi], g, dy[sel], dz[sel], cfg, rng,
+                                      None if noise is None else noise[lo:hi])
         index = index[gidx]
         counts *= (index >= 0)[:, None]
-        return _Batch(counts, index, wrench, N, sim, sp)
+        return _Batch(counts, index, wrench, N, sim, sp, np.atleast_1d(np.asarray(f, float)),
+                      np.atleast_1d(np.asarray(phi, float)))
 
     @staticmethod
     def _scatter(counts: np.ndarray, index: np.ndarray) -> np.ndarray:
@@ -1144,16 +1166,53 @@ class BottleRig:
         g = _stack_grasps([_check_grasp(grasp, self.config)])
         b = self._simulate([liq], f[None], phi[None], g, np.zeros(1, dtype=int), [start_time_s], rng)
         _check_responsive(b.counts, self.config)
-        texels = self._scatter(b.counts, b.index)[0]
-        times = self.frame_times()
-        q = TANK_ANGLE_SIGN * b.sim[3, 0]  # joint angle from the tank rotation
-        sp1 = SloshParameters(**{k.name: float(np.atleast_1d(getattr(b.slosh, k.name))[0])
+        return self._recording(b, 0, liq, grasp, self._scatter(b.counts, b.index)[0])
+
+    def _recording(self, b: _Batch, i: int, liq: Liquid, grasp: Grasp, texels: np.ndarray) -> Recording:
+        """The :class:`Recording` of recording ``i`` of a simulated batch."""
+        q = TANK_ANGLE_SIGN * b.sim[3, i]  # joint angle from the tank rotation
+        sp1 = SloshParameters(**{k.name: float(np.atleast_1d(getattr(b.slosh, k.name))[i])
                                  for k in dataclasses.fields(SloshParameters)})
-        truth = RecordingTruth(liquid=liq, theta=liq.theta, slosh=sp1, slosh_angle_rad=b.sim[0, 0].copy(),
-                               wrench=b.wrench[:, 0].T.copy(), pad_force_n=b.pad_force[0].copy(), grasp=grasp)
-        return Recording(texels=texels, times=times, commanded_angle_deg=np.rad2deg(q),
-                         frequency_hz=float(f), angle_deg=float(phi),
+        truth = RecordingTruth(liquid=liq, theta=liq.theta, slosh=sp1, slosh_angle_rad=b.sim[0, i].copy(),
+                               wrench=b.wrench[:, i].T.copy(), pad_force_n=b.pad_force[i].copy(), grasp=grasp)
+        return Recording(texels=texels, times=self.frame_times(), commanded_angle_deg=np.rad2deg(q),
+                         frequency_hz=float(b.sim_f[i]), angle_deg=float(b.sim_phi[i]),
                          frame_rate_hz=self.config.frame_rate_hz, truth=truth)
+
+    def record_sequence(self, liquid: Liquid | float, frequencies_hz, angles_deg, rng: np.random.Generator | int,
+                        grasp: Grasp, start_times_s) -> list[Recording]:
+        """Recordings of known actions in a row on one grasp, simulated together.
+
+        The same recordings, bitwise, as :meth:`record` called for each action in turn with the
+        same generator, grasp and start times (the random numbers are drawn in that order), for a
+        fraction of the time: the integration runs once for all of them.
+
+        Args:
+            liquid: a :class:`Liquid` or a viscosity in cSt. frequencies_hz, angles_deg: (S,) actions.
+            rng: generator (or non-negative int seed) for the sensor noise. grasp: the grasp.
+            start_times_s: (S,) drift clock of each action (finite, >= 0).
+
+        Raises:
+            as :meth:`record`; ShapeError when the arrays are not all (S,), S >= 1.
+        """
+        liq = liquid_from_viscosity(liquid)
+        _check_fits([liq], self.config)
+        f = np.atleast_1d(_as_float_array(frequencies_hz, "frequencies_hz", "Hz"))
+        phi = np.atleast_1d(_as_float_array(angles_deg, "angles_deg", "deg"))
+        starts = np.atleast_1d(_as_float_array(start_times_s, "start_times_s", "s", error=ShapeError))
+        n = f.shape[0]
+        if f.ndim != 1 or n == 0 or phi.shape != (n,) or starts.shape != (n,):
+            raise ShapeError(f"frequencies_hz, angles_deg and start_times_s must all be (S,) with S >= 1, got "
+                             f"{f.shape}, {phi.shape}, {starts.shape}")
+        f, phi = check_action(f, phi)  # clamped onto the box within its edge tolerance, as record() does
+        if not np.all(np.isfinite(starts)) or np.any(starts < 0):
+            raise OutOfDomainError(f"start_times_s must be finite and >= 0, got {starts.tolist()}")
+        rng = _as_rng(rng)
+        g = _stack_grasps([_check_grasp(grasp, self.config)])
+        b = self._simulate([liq] * n, f, phi, g, np.zeros(n, dtype=int), starts, rng, sequential_draws=True)
+        _check_responsive(b.counts, self.config)
+        texels = self._scatter(b.counts, b.index)
+        return [self._recording(b, i, liq, grasp, texels[i]) for i in range(n)]
 
     def simulate_compact(self, liquids, frequencies_hz, angles_deg, seed: np.random.Generator | int, *,
                          recordings_per_grasp: int = 1, grasp: Grasp | None = None,
@@ -1254,3 +1313,17 @@ class BottleSession:
                               start_time_s=self.clock_s)
         self.clock_s += self.rig.config.step_duration_s
         return rec
+
+    def shake_many(self, frequencies_hz, angles_deg) -> list[Recording]:
+        """The next S actions known in advance: the recordings, bitwise, that S calls of
+        :meth:`shake` give, simulated together (:meth:`BottleRig.record_sequence`)."""
+        f = np.atleast_1d(_as_float_array(frequencies_hz, "frequencies_hz", "Hz"))
+        if f.ndim != 1:
+            raise ShapeError(f"frequencies_hz must be (S,), got shape {f.shape}")
+        starts, clock = [], self.clock_s
+        for _ in range(f.shape[0]):  # the drift clock as shake() advances it, one addition per action
+            starts.append(clock)
+            clock += self.rig.config.step_duration_s
+        recs = self.rig.record_sequence(self.liquid, f, angles_deg, self.rng, self.grasp, starts)
+        self.clock_s = clock
+        return recs
