@@ -96,7 +96,6 @@ def confound(gp, viscosities, grasps: int, seed: int) -> list[dict]:
 def leave_one_liquid_out(gp, seed: int) -> list[dict]:
     from bayesense.experiments.viscosity_noise import NoiseWhitening, grasp_bias_of
     from bayesense.features.tactile import stabilize_features
-    from bayesense.models.gp import GP, build_params
     from bayesense.sim.bottle_data import collect_training_data
 
     d = collect_training_data(n_points=int(gp.meta.get("num_train", 4563)) + int(gp.meta.get("num_valid", 507)),
@@ -110,19 +109,12 @@ def leave_one_liquid_out(gp, seed: int) -> list[dict]:
     noise = bias.noise_cov.numpy()
     Sd = bias.disc_cov.numpy()
     E = Yt.shape[1]
-    th = Xt[:, 0].numpy()
     rows = []
-    for lv in np.unique(np.round(th, 9)):
-        m = np.abs(th - lv) < 1e-8
-        fold = GP(build_params(Xt[~m], Yt[~m], gp.hyper, kind=gp.kind, inducing=gp.params.support), gp.hyper, meta={})
-        Xm = Xt[m].clone().requires_grad_(True)
-        mu, var = fold.predict(Xm, include_noise=False)
-        D = np.stack([torch.autograd.grad(mu[:, e].sum(), Xm, retain_graph=e + 1 < E)[0][:, 0].numpy()
-                      for e in range(E)], 1)
-        R = (Yt[m] - mu.detach()).numpy()
+    for lv, m, mu, var, D in V.leave_one_liquid_out(gp, Xt, Yt, theta_grad=True):
+        R = (Yt[m] - mu).numpy()
         v = bias.disc_scale.at(Xt[m, 1:]).clamp_min(0).numpy()
         S = noise[None] + v[:, None, None] * Sd[None]
-        S[:, np.arange(E), np.arange(E)] += var.detach().mean(1).numpy()[:, None]
+        S[:, np.arange(E), np.arange(E)] += var.mean(1).numpy()[:, None]
         q = np.linalg.solve(S, D[..., None])[..., 0]
         info = np.einsum("ne,ne->n", q, D)
         err = np.einsum("ne,ne->n", q, R) / info

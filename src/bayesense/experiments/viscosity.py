@@ -254,12 +254,36 @@ def train_sensor_model(
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
 
 
+def leave_one_liquid_out(gp: GP, X: torch.Tensor, Y: torch.Tensor, theta_grad: bool = False):
+    """Each training level predicted by the model conditioned on the other levels only.
+
+    With the fitted hyperparameters and pseudo-inputs (:func:`bayesense.models.gp.build_params`).
+    Yields ``(level, mask, mean, var, dmu_dtheta)`` per θ level: the rows of that level, the fold
+    model's latent mean and variance there (``(n, E)``, detached) and, with ``theta_grad``, its
+    ``∂μ/∂θ`` at those rows (``(n, E)`` numpy, else None).
+    """
+    from ..models.gp import build_params
+
+    th = X[:, 0].numpy()
+    for lv in np.unique(np.round(th, 9)):
+        m = np.abs(th - lv) < 1e-8
+        p = build_params(X[~m], Y[~m], gp.hyper, kind=gp.kind,
+                         inducing=gp.params.support if gp.kind != "exact" else None)
+        fold = GP(p, gp.hyper, meta={})
+        Xm = X[m].clone().requires_grad_(theta_grad)
+        mu, var = fold.predict(Xm, include_noise=False)
+        D = None
+        if theta_grad:  # one output at a time
+            D = np.stack([torch.autograd.grad(mu[:, e].sum(), Xm, retain_graph=e + 1 < mu.shape[1])[0][:, 0].numpy()
+                          for e in range(mu.shape[1])], 1)
+        yield float(lv), m, mu.detach(), var.detach(), D
+
+
 def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, noise_cov=None):
     """Leave-one-liquid-out residuals → the model-discrepancy offset.
 
-    Each training level is predicted by the model conditioned on the other levels only, with the
-    fitted hyperparameters and pseudo-inputs (:func:`bayesense.models.gp.build_params`); the
-    residuals go to
+    Each training level is predicted by the model conditioned on the other levels only
+    (:func:`leave_one_liquid_out`); the residuals go to
     :func:`.viscosity_noise.estimate_discrepancy`, one stratum per left-out liquid. None with fewer
     than 3 levels.
 
@@ -276,25 +300,14 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, no
     estimator reads θ from (:func:`.viscosity_noise.estimate_discrepancy_theta_scale`; each fold
     model's ∂μ/∂θ at its left-out rows); ``info["theta_scale"]`` records the fit.
     """
-    from ..models.gp import build_params
-
-    th = X[:, 0].numpy()
-    levels = np.unique(np.round(th, 9))
-    if levels.size < 3:
+    if np.unique(np.round(X[:, 0].numpy(), 9)).size < 3:
         return None
     R, A, G, L, D, V = [], [], [], [], [], []
-    for lv in levels:
-        m = np.abs(th - lv) < 1e-8
-        p = build_params(X[~m], Y[~m], gp.hyper, kind=gp.kind,
-                         inducing=gp.params.support if gp.kind != "exact" else None)
-        fold = GP(p, gp.hyper, meta={})
-        Xm = X[m].clone().requires_grad_(noise_cov is not None)
-        mu, var = fold.predict(Xm, include_noise=False)
-        if noise_cov is not None:  # the fold model's dμ/dθ at its left-out rows, one output at a time
-            D.append(np.stack([torch.autograd.grad(mu[:, e].sum(), Xm, retain_graph=e + 1 < mu.shape[1])[0][:, 0].numpy()
-                               for e in range(mu.shape[1])], 1))
-            V.append(var.detach().mean(1).numpy())
-        R.append((Y[m] - mu.detach()).numpy())
+    for lv, m, mu, var, dmu in leave_one_liquid_out(gp, X, Y, theta_grad=noise_cov is not None):
+        if noise_cov is not None:  # the fold model's dμ/dθ at its left-out rows
+            D.append(dmu)
+            V.append(var.mean(1).numpy())
+        R.append((Y[m] - mu).numpy())
         A.append(X[m, 1:].numpy())
         G.append(np.asarray(groups)[m])
         L.append(np.full(int(m.sum()), lv))
@@ -870,8 +883,11 @@ def run_estimation(
         recordings = iter(session.shake_many([float(x[0]) for x in xs], [float(x[1]) for x in xs]))
     records = []
     for t in range(1, steps + 1):
-        sel = strat.select(t, rb.theta, gen) if planned is None else planned[t - 1]
-        x = box.validate(sel.action)
+        if planned is None:
+            sel = strat.select(t, rb.theta, gen)
+            x = box.validate(sel.action)
+        else:
+            sel, x = planned[t - 1], xs[t - 1]
         # the part of the update that needs only the action is done before the shake, as
         # ViscosityEstimator.next_action does on a robot (the recording takes 8 s); same belief to rounding
         t0 = time.perf_counter()
