@@ -683,13 +683,14 @@ def test_objective_value_and_grad_equal_autograd(kind, history):
     assert float(((g - g_ref).abs() / scale).max()) <= 1e-8
     if history:
         # the offsets' quadratic term in general position: the filter's states happen to give
-        # symmetric E×E blocks, so perturb C_bb by a random matrix that keeps only the symmetry
-        # C[k, i, l, j] = C[l, j, k, i] that the closed form relies on
-        CK, E = obj.C_bb.shape[0], obj.E
+        # symmetric E×E blocks, so perturb C_pair by a random matrix that keeps only the symmetry
+        # C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)] that the closed form relies on
+        E = obj.E
+        CK = math.isqrt(obj.C_pair.shape[0])
         # (positive semidefinite, so that S stays positive definite)
         A = torch.randn(CK * E, CK * E, generator=gen, dtype=F64) / (CK * E)
-        R = (A @ A.T).reshape(CK, E * CK * E)  # rows (k, i), columns (l, j) -> (k, (i, l, j))
-        obj.C_bb = obj.C_bb + 0.1 * float(obj.C_bb.abs().max()) * R
+        R = (A @ A.T).reshape(CK, E, CK, E).permute(0, 2, 1, 3).reshape(CK * CK, E * E)  # rows (p, i), cols (q, j)
+        obj.C_pair = obj.C_pair + 0.1 * float(obj.C_pair.abs().max()) * R
         u = x.clone().requires_grad_(True)
         v_ref = obj(u)
         (g_ref,) = torch.autograd.grad(v_ref.sum(), u)

@@ -235,22 +235,39 @@ class ScaleField:
     a_nodes: torch.Tensor
     var: torch.Tensor  # (nf, na), >= 0
 
+    def __post_init__(self):
+        # for _cell: the node ranges as floats, the values flattened, and the flat offsets of a
+        # cell's four corners (the action search looks up the field ~10 times per selection)
+        if not (self.f_nodes.ndim == 1 and self.a_nodes.ndim == 1 and self.f_nodes.numel() >= 2
+                and self.a_nodes.numel() >= 2 and self.var.shape == (self.f_nodes.numel(), self.a_nodes.numel())):
+            raise ShapeError(f"a scale field needs 1-D node vectors of >= 2 values each and values (nf, na); got "
+                             f"nodes {tuple(self.f_nodes.shape)} and {tuple(self.a_nodes.shape)}, values "
+                             f"{tuple(self.var.shape)}")
+        na = self.a_nodes.numel()
+        object.__setattr__(self, "_geometry", (
+            tuple((float(n[0]), float(n[-1]), n.numel()) for n in (self.f_nodes, self.a_nodes)),
+            self.var.reshape(-1), torch.tensor([0, na, 1, na + 1])))
+
     def _cell(self, x: torch.Tensor):
         """The corner values of the cell holding ``x`` (clamped to the node range), the fractional
         position (u, w) in it, and du/dx_f, dw/dx_φ (0 beyond a clamped side, as torch's clamp:
         the gradient passes on its bounds, not beyond them)."""
-        def locate(nodes, v):
-            lo, hi, n = float(nodes[0]), float(nodes[-1]), nodes.numel()
+        (fr, ar), flat, offsets = self._geometry
+        na = offsets[1]
+
+        def locate(nodes, rng, v):
+            lo, hi, n = rng
             inside = ((v >= lo) & (v <= hi)).to(v.dtype)
             v = v.clamp(lo, hi)
             i = torch.floor((v.detach() - lo) * ((n - 1) / (hi - lo))).long().clamp(0, n - 2)
-            step = nodes[i + 1] - nodes[i]
-            return i, (v - nodes[i]) / step, inside / step
+            left = nodes[i]
+            step = nodes[i + 1] - left
+            return i, (v - left) / step, inside / step
 
-        i, u, du = locate(self.f_nodes, x[..., 0])
-        j, w, dw = locate(self.a_nodes, x[..., 1])
-        V = self.var
-        return (V[i, j], V[i + 1, j], V[i, j + 1], V[i + 1, j + 1]), u, w, du, dw
+        i, u, du = locate(self.f_nodes, fr, x[..., 0])
+        j, w, dw = locate(self.a_nodes, ar, x[..., 1])
+        corners = flat[(i * na + j).unsqueeze(-1) + offsets].unbind(-1)
+        return corners, u, w, du, dw
 
     def at(self, x: torch.Tensor) -> torch.Tensor:
         """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""
@@ -1273,8 +1290,18 @@ class BiasedInformationObjective:
         self.cov_nug = [comp.cov + OFFSET_NUGGET * comp.cov.diagonal().mean() * eye for comp in self.comps]
         self.floor = NUGGET_FLOOR * eye
         C = run.C
+        # the components as stacked tables, so that one evaluation costs a fixed number of torch
+        # calls whatever the number of components (at the optimizer's 8 starts the calls' overhead,
+        # not their arithmetic, is the time): the K(x, x) + nugget matrices (C, E E); the mixture
+        # of SE terms of every correlation, rho_c = exp(-½ d² ⋅ ils2) @ mix (RunBelief's tables);
+        # for its gradient, mix_g[q, (dim, c)] = ils2[dim, q] mix[q, c]
+        self._cn = torch.stack(self.cov_nug).reshape(C, E * E)
+        self._ils2 = torch.from_numpy(run._ils2)  # (2, Q)
+        self._mix = torch.from_numpy(run._mix)  # (Q, C)
+        self._mix_g = (self._ils2.unsqueeze(-1) * self._mix.unsqueeze(0)).permute(1, 0, 2).reshape(-1, 2 * C)
+        self._scaled = [c for c, comp in enumerate(self.comps) if comp.scale is not None]
         if K:
-            self.sX = [torch.from_numpy(run._sv[:, c].copy()) for c in range(C)]  # sqrt v_c(X)
+            self.sX = torch.from_numpy(run._sv.copy())  # (K, C) sqrt v_c(X)
             # all in torch, whose thread setting the CLI pins: numpy's threaded BLAS stalled now and
             # then on these 220×220 products (up to 30 ms against a 0.3 ms median)
             # from the filter's L^{-1} (K_ss = L L^T): K_ss^{-1} Σ_sθ = L^{-T} L^{-1} Σ_sθ and
@@ -1288,14 +1315,18 @@ class BiasedInformationObjective:
             M4 = 0.5 * (M + M.T)
             U = u.reshape(K, E)
             Sig = [comp.cov for comp in self.comps]
-            self.C_tb = torch.cat([U @ Sig[c] for c in range(C)])  # (C K, E)
-            # C_bb[(c, k), i, (d, l), j] = (Σ_c M[k, :, l, :] Σ_d)[i, j]
-            Cbb = torch.empty(C, K, E, C, K, E, dtype=F64)
+            self.C_tb = torch.cat([U @ Sig[c] for c in range(C)])  # (C K, E), rows (c, k)
+            # the quadratic term a^T C a with a the candidate's C K scalars, as one GEMM on the
+            # pairs a_(c,k) a_(d,l): C_pair[((c, k), (d, l)), (i, j)] = (Σ_c M[k, :, l, :] Σ_d)[i, j]
+            # (on 647 candidates 1.3 ms against 6.6 ms for the two-stage contraction before).
+            # It has the symmetry C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)].
+            Mb = M4.reshape(K, E, K, E).permute(0, 2, 1, 3)  # (K, K, E, E): the blocks M[k, :, l, :]
+            Cp = torch.empty(C, K, C, K, E, E, dtype=F64)
             for c in range(C):
-                left = (Sig[c] @ M4.reshape(K, E, K * E)).reshape(K * E * K, E)  # Σ_j Σ_c[i, j] M[k, j, l, m]
+                left = Sig[c] @ Mb
                 for d in range(C):
-                    Cbb[c, :, :, d] = (left @ Sig[d]).reshape(K, E, K, E)
-            self.C_bb = Cbb.reshape(C * K, E * C * K * E)
+                    Cp[c, :, d] = left @ Sig[d]
+            self.C_pair = Cp.reshape(C * K * C * K, E * E)
 
     @property
     def crease_nodes(self) -> tuple | None:
@@ -1333,67 +1364,79 @@ class BiasedInformationObjective:
         :math:`w = S^{-1} C`, and :math:`\partial I = \tfrac12 \partial r / (1 - r)`. No autograd graph:
         at the optimizer's few starts its bookkeeping took more time than the arithmetic. Checked
         against autograd through :meth:`__call__` in ``tests/test_viscosity_noise.py``.
+
+        Evaluated in ``torch.inference_mode()`` (no autograd bookkeeping: ~20 % off each of the
+        optimizer's steps, which make ~700 small torch calls) and returned as normal tensors.
         """
-        return self._evaluate(x, grad=True)
+        with torch.inference_mode():
+            value, grad = self._evaluate(x, grad=True)
+        return value.clone(), grad.clone()
 
     def _evaluate(self, x: torch.Tensor, grad: bool):
         """The MI at ``x``, and with ``grad`` its gradient (else None); each derivative ``d…`` is
-        the quantity of the same name differentiated along the action dims (a leading ``2`` axis)."""
+        the quantity of the same name differentiated along the action dims (a ``2`` axis after
+        the batch dims)."""
         if grad:
             m, _, dS_f, dC_f = self.partial.jet(x)  # dS_f (..., 2, E, E), dC_f (..., 2, 1, E)
             dC_tf = dC_f[..., 0, :] * self.shrink  # (..., 2, E)
         else:
             m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E) = Cov[u, f]
         C_tf = m.cross_cov[..., 0, :] * self.shrink  # (..., E) Cov[θ, f]
-        # K(x, x) + the new action's nugget, OFFSET_NUGGET tr K(x, x) / E + NUGGET_FLOOR, folded into
-        # the components' matrices (one product per component); each scale field looked up once
-        vx, dvx = [], []
-        for comp in self.comps:
-            if comp.scale is None:
-                vx.append(None)
-                dvx.append(None)
-            elif grad:
-                v, g = comp.scale.at_with_grad(x)
-                dvx.append(g * (v >= 0).to(v.dtype).unsqueeze(-1))  # clamp_min(0): passes at 0, as torch's
-                vx.append(v.clamp_min(0))
-            else:
-                vx.append(comp.scale.at(x).clamp_min(0))
-        P_bb = self.floor + sum(cn if v is None else v[..., None, None] * cn
-                                for v, cn in zip(vx, self.cov_nug, strict=True))
-        if grad:
-            dP_bb = torch.zeros(*x.shape, self.E, self.E, dtype=F64)
-            for g, cn in zip(dvx, self.cov_nug, strict=True):
-                if g is not None:
-                    dP_bb = dP_bb + g[..., None, None] * cn
-        if self.K:
-            a, da = [], []
-            for c, comp in enumerate(self.comps):
+        batch, E, C = x.shape[:-1], self.E, len(self.comps)
+        # v_c(x), each scale field looked up once (1 for a component without one), clamped at 0
+        # with torch's convention for the gradient (it passes at 0)
+        if self._scaled:
+            vs, dvs = [], []
+            for c in self._scaled:
                 if grad:
-                    p, dp = comp.corr_with_grad(x.unsqueeze(-2), self.actions)  # (..., K), (..., 2, K)
+                    v, g = self.comps[c].scale.at_with_grad(x)
+                    dvs.append(g * (v >= 0).to(v.dtype).unsqueeze(-1))
                 else:
-                    p = comp.corr(x.unsqueeze(-2), self.actions)  # (..., K)
-                if vx[c] is not None:
-                    sv = vx[c].sqrt()
-                    if grad:
-                        # d sqrt(v) = dv / (2 sqrt v); 0 where v = 0 (autograd would give NaN there)
-                        dsv = torch.where((sv > 0).unsqueeze(-1), 0.5 * dvx[c] / sv.clamp_min(1e-300).unsqueeze(-1),
-                                          torch.zeros_like(dvx[c]))
-                        dp = (dp * sv[..., None, None] + p.unsqueeze(-2) * dsv.unsqueeze(-1)) * self.sX[c]
-                    p = p * sv.unsqueeze(-1) * self.sX[c]
-                a.append(p)
+                    v = self.comps[c].scale.at(x)
+                vs.append(v.clamp_min(0))
+            if len(self._scaled) == C:
+                vx = torch.stack(vs, -1)  # (..., C)
+                dvx = torch.stack(dvs, -1) if grad else None  # (..., 2, C)
+            else:
+                vx = torch.ones(*batch, C, dtype=F64)
+                vx[..., self._scaled] = torch.stack(vs, -1)
                 if grad:
-                    da.append(dp)
-            a = torch.cat(a, dim=-1)  # (..., C K)
-            P_tb = a @ self.C_tb  # (..., E)
-            CK = a.shape[-1]
-            T = (a @ self.C_bb).reshape(*a.shape[:-1], self.E, CK, self.E)  # Σ_k a_k C[k, i, l, j]
-            # Σ_l T[i, l, j] a_l as a batched product (einsum's path planning cost more than the sum)
-            P_bb = P_bb + (a[..., None, None, :] @ T).squeeze(-2)
+                    dvx = torch.zeros(*batch, 2, C, dtype=F64)
+                    dvx[..., self._scaled] = torch.stack(dvs, -1)
+        else:
+            vx, dvx = torch.ones(*batch, C, dtype=F64), (torch.zeros(*batch, 2, C, dtype=F64) if grad else None)
+        # K(x, x) + the new action's nugget, OFFSET_NUGGET tr K(x, x) / E + NUGGET_FLOOR, folded into
+        # the components' matrices
+        P_bb = self.floor + (vx @ self._cn).unflatten(-1, (E, E))
+        if grad:
+            dP_bb = (dvx @ self._cn).unflatten(-1, (E, E))  # (..., 2, E, E)
+        if self.K:
+            d = x.unsqueeze(-2) - self.actions  # (..., K, 2)
+            ew = torch.exp(-0.5 * (d.pow(2) @ self._ils2))  # (..., K, Q) the SE terms
+            p = ew @ self._mix  # (..., K, C) rho_c(x, X)
+            sv = vx.sqrt()  # (..., C)
+            a = (p * (sv.unsqueeze(-2) * self.sX)).transpose(-1, -2).flatten(-2)  # (..., C K), order (c, k)
             if grad:
-                da = torch.cat(da, dim=-1)  # (..., 2, C K)
-                dP_tb = da @ self.C_tb  # (..., 2, E)
-                # d(a^T C a) = Z + Z^T with Z_ij = Σ_l da_l T[i, l, j], since C[k, i, l, j] = C[l, j, k, i]
-                Z = (da[..., :, None, None, :] @ T.unsqueeze(-4)).squeeze(-2)  # (..., 2, E, E)
+                # d rho / dx = -d ⊙ (ew @ mix_g); d sqrt(v) = dv / (2 sqrt v), 0 where v = 0
+                # (autograd would give NaN there)
+                dp = -(d.unsqueeze(-1) * (ew @ self._mix_g).unflatten(-1, (2, C)))  # (..., K, 2, C)
+                dsv = torch.where((sv > 0).unsqueeze(-2), 0.5 * dvx / sv.clamp_min(1e-300).unsqueeze(-2),
+                                  torch.zeros_like(dvx))  # (..., 2, C)
+                da = ((dp * sv[..., None, None, :] + p.unsqueeze(-2) * dsv.unsqueeze(-3))
+                      * self.sX.unsqueeze(-2))  # (..., K, 2, C)
+                A = torch.cat([a.unsqueeze(-2), da.permute(*range(da.dim() - 3), -2, -1, -3).flatten(-2)],
+                              -2)  # (..., 3, C K): a and its two derivatives
+            else:
+                A = a.unsqueeze(-2)
+            # P_tb = a C_tb; the quadratic term a^T C a over the pairs (see __init__), and with the
+            # gradient Z' = (da ⊗ a) C_pair, d(a^T C a) = Z' + Z'^T by C_pair's symmetry
+            P_tbs = A @ self.C_tb  # (..., 1 or 3, E)
+            Q = ((A.unsqueeze(-1) * a[..., None, None, :]).flatten(-2) @ self.C_pair).unflatten(-1, (E, E))
+            P_tb = P_tbs[..., 0, :]
+            P_bb = P_bb + Q[..., 0, :, :]
+            if grad:
+                dP_tb = P_tbs[..., 1:, :]  # (..., 2, E)
+                Z = Q[..., 1:, :, :]
                 dP_bb = dP_bb + Z + Z.transpose(-1, -2)
         else:
             P_tb = torch.zeros_like(C_tf)
