@@ -236,38 +236,36 @@ class ScaleField:
     var: torch.Tensor  # (nf, na), >= 0
 
     def __post_init__(self):
-        # for _cell: the node ranges as floats, the values flattened, and the flat offsets of a
-        # cell's four corners (the action search looks up the field ~10 times per selection)
         if not (self.f_nodes.ndim == 1 and self.a_nodes.ndim == 1 and self.f_nodes.numel() >= 2
                 and self.a_nodes.numel() >= 2 and self.var.shape == (self.f_nodes.numel(), self.a_nodes.numel())):
             raise ShapeError(f"a scale field needs 1-D node vectors of >= 2 values each and values (nf, na); got "
                              f"nodes {tuple(self.f_nodes.shape)} and {tuple(self.a_nodes.shape)}, values "
                              f"{tuple(self.var.shape)}")
-        na = self.a_nodes.numel()
+        nf, na = self.f_nodes.numel(), self.a_nodes.numel()
+        lo = torch.stack([self.f_nodes[0], self.a_nodes[0]])
+        hi = torch.stack([self.f_nodes[-1], self.a_nodes[-1]])
+        # for _cell, both dims at once (the action search looks the field up ~10 times per
+        # selection): the node range, index scale and last cell per dim, the nodes end to end with
+        # each dim's offset, the values flattened, and the flat offsets of a cell's four corners
         object.__setattr__(self, "_geometry", (
-            tuple((float(n[0]), float(n[-1]), n.numel()) for n in (self.f_nodes, self.a_nodes)),
-            self.var.reshape(-1), torch.tensor([0, na, 1, na + 1])))
+            lo, hi, torch.tensor([nf - 1, na - 1], dtype=F64) / (hi - lo), torch.tensor([nf - 2, na - 2]),
+            torch.cat([self.f_nodes, self.a_nodes]), torch.tensor([0, nf]), self.var.reshape(-1),
+            torch.tensor([0, na, 1, na + 1]), na))
 
     def _cell(self, x: torch.Tensor):
-        """The corner values of the cell holding ``x`` (clamped to the node range), the fractional
-        position (u, w) in it, and du/dx_f, dw/dx_φ (0 beyond a clamped side, as torch's clamp:
-        the gradient passes on its bounds, not beyond them)."""
-        (fr, ar), flat, offsets = self._geometry
-        na = offsets[1]
-
-        def locate(nodes, rng, v):
-            lo, hi, n = rng
-            inside = ((v >= lo) & (v <= hi)).to(v.dtype)
-            v = v.clamp(lo, hi)
-            i = torch.floor((v.detach() - lo) * ((n - 1) / (hi - lo))).long().clamp(0, n - 2)
-            left = nodes[i]
-            step = nodes[i + 1] - left
-            return i, (v - left) / step, inside / step
-
-        i, u, du = locate(self.f_nodes, fr, x[..., 0])
-        j, w, dw = locate(self.a_nodes, ar, x[..., 1])
-        corners = flat[(i * na + j).unsqueeze(-1) + offsets].unbind(-1)
-        return corners, u, w, du, dw
+        """The corner values (v00, v10, v01, v11) of the cell holding ``x`` (clamped to the node
+        range), the fractional position (u, w) in it, and du/dx_f, dw/dx_φ (0 beyond a clamped
+        side, as torch's clamp: the gradient passes on its bounds, not beyond them)."""
+        lo, hi, scale, last, nodes, offset, flat, corner, na = self._geometry
+        inside = ((x >= lo) & (x <= hi)).to(x.dtype)
+        v = torch.clamp(x, lo, hi)
+        i = torch.minimum(torch.floor((v.detach() - lo) * scale).long().clamp_min(0), last)  # (..., 2)
+        k = i + offset
+        left = nodes[k]
+        step = nodes[k + 1] - left
+        frac, dfrac = ((v - left) / step).unbind(-1), (inside / step).unbind(-1)
+        corners = flat[(i[..., 0] * na + i[..., 1]).unsqueeze(-1) + corner].unbind(-1)
+        return corners, frac[0], frac[1], dfrac[0], dfrac[1]
 
     def at(self, x: torch.Tensor) -> torch.Tensor:
         """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""

@@ -28,6 +28,7 @@ belief over θ) and the rest are known (the action x): for a known dim the facto
 
 from __future__ import annotations
 
+import functools
 import math
 from typing import NamedTuple
 
@@ -178,28 +179,28 @@ class PartialMoments:
         quad1 = (W.T * S1W).sum(0)
         logdet1 = 2.0 * torch.log(L1.diagonal()).sum() - torch.log(ls2u).sum()
         self.q_u = p.signal_var * torch.exp(-0.5 * logdet1 - 0.5 * quad1)  # (U,)
-        L2 = cholesky(cov_u + 0.5 * torch.diag(ls2u), name="Sigma + Lambda/2", warn=False)
-        G = W @ torch.cholesky_solve(W.T, L2)
-        d = G.diagonal()
-        zpz = 0.25 * (d[:, None] + d[None, :] + 2.0 * G)
-        logdet2 = 2.0 * torch.log(L2.diagonal()).sum() - torch.log(0.5 * ls2u).sum()
-        from .kernels import sq_dist
-
-        cross_u = torch.exp(-0.25 * sq_dist(Zu, Zu, p.lengthscale[self.u_idx]))
-        self.Q_u = p.signal_var**2 * cross_u * torch.exp(-0.5 * logdet2 - 0.5 * zpz)  # (U, U)
-        self.BQ_u = p.B * self.Q_u  # (U, U)
+        self._W, self._Zu, self._ls2u = W, Zu, ls2u
         # Q_u = E[k_u(z) k_u(z)^T] over the belief is a Gram matrix (PSD) and numerically low-rank
         # over a few uncertain dims, so beta^T diag(k) Q_u diag(k) beta goes through an (r x U)
         # factor F, F^T F = Q_u, r << U. With one uncertain dim F is the closed-form rank-one series
         # of scalar_belief_moments (no U×U eigendecomposition: it was 4 ms of a 40 ms action search;
-        # F is then a function of the belief's values, not differentiable in them). Otherwise, and
-        # for a belief wide against the lengthscale, the eigenpairs above 1e-14 of the largest.
+        # F is then a function of the belief's values, not differentiable in them), and B ⊙ Q_u is
+        # B ⊙ F^T F (an r-deep product instead of the dense closed form's U×U exponentials and
+        # products: ~1.7 ms less per selection of the viscosity model. Against an extended-precision
+        # reference on the shipped viscosity model, Q_u is within 5e-16 of its largest entry either
+        # way, and k^T (B ⊙ Q_u) k within 2–4e-10 of the signal variance with F as with the dense
+        # form, whose error, from B's large entries, is 2–3e-10). Otherwise, and for a belief wide against the
+        # lengthscale, F holds the eigenpairs above 1e-14 of the largest of the dense Q_u.
         self.FQ_u = _series_factor(Zu[:, 0] - mean_u[0], float(cov_u[0, 0]), float(ls2u[0]),
                                    p.signal_var) if Du == 1 else None
         if self.FQ_u is None:
-            w, V = torch.linalg.eigh(0.5 * (self.Q_u + self.Q_u.T))
+            Q = self.Q_u
+            w, V = torch.linalg.eigh(0.5 * (Q + Q.T))
             keep = w > 1e-14 * w.max().clamp_min(1e-300)
             self.FQ_u = (V[:, keep] * w[keep].sqrt()).T.contiguous()  # (r, U)
+            self.BQ_u = p.B * Q  # (U, U)
+        else:
+            self.BQ_u = p.B * (self.FQ_u.T @ self.FQ_u)
         # cross-covariance for the uncertain block: Sigma_u (Sigma_u+Lam_u)^-1 W^T (q ⊙ beta)
         self.Cproj = cov_u @ torch.cholesky_solve(W.T, L1)  # (Du, U)
         # Everything a call needs that is linear in the known-dims kernel row k_x comes out of one
@@ -222,6 +223,22 @@ class PartialMoments:
         G_T = (self.FQ_u.T.unsqueeze(-1) * beta.unsqueeze(-2)).reshape(-1, self._r * E)  # (U, r E)
         G_C = (self.Cproj.T.unsqueeze(-1) * qb.unsqueeze(-2)).reshape(-1, Du * E)  # (U, Du E)
         self._G = torch.cat([qb, G_T, G_C], dim=-1)
+
+    @functools.cached_property
+    def Q_u(self) -> torch.Tensor:
+        """``(U, U)`` :math:`E[k_u(z) k_u(z)^\top]` over the belief, in closed form (dense; with one
+        uncertain dim the evaluation uses the factor ``FQ_u`` instead)."""
+        p = self.gp.params
+        W, ls2u = self._W, self._ls2u
+        L2 = cholesky(self.cov_u + 0.5 * torch.diag(ls2u), name="Sigma + Lambda/2", warn=False)
+        G = W @ torch.cholesky_solve(W.T, L2)
+        d = G.diagonal()
+        zpz = 0.25 * (d[:, None] + d[None, :] + 2.0 * G)
+        logdet2 = 2.0 * torch.log(L2.diagonal()).sum() - torch.log(0.5 * ls2u).sum()
+        from .kernels import sq_dist
+
+        cross_u = torch.exp(-0.25 * sq_dist(self._Zu, self._Zu, p.lengthscale[self.u_idx]))
+        return p.signal_var**2 * cross_u * torch.exp(-0.5 * logdet2 - 0.5 * zpz)
 
     def __call__(self, x: torch.Tensor) -> Moments:
         """Moments for known inputs ``x`` ``(..., Dk)``; cross_cov is ``(..., Du, E)`` (uncertain block)."""
