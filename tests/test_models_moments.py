@@ -16,6 +16,7 @@ U^2 terms beta_ai Q_ij beta_bj and B_ij Q_ij, so ``roundoff_scale`` is n eps tim
 absolute values.
 """
 
+import numpy as np
 import pytest
 import torch
 
@@ -334,6 +335,10 @@ def test_partial_moments_jet_equals_the_autograd_jacobian(kind, u_idx, eig, monk
     for a, b in zip(mo, ref, strict=True):  # the same products, batched differently
         torch.testing.assert_close(a, b, rtol=1e-13, atol=1e-15)
     assert d_mean.shape == (7, Dk, E) and d_cov.shape == (7, Dk, E, E) and d_cross.shape == (7, Dk, Du, E)
+    # jet_np (the optimizer's inner loop, in numpy): the same arithmetic, rounding aside
+    for got, want in zip(pm.jet_np(x.numpy()), (mo.mean, mo.cov, mo.cross_cov, d_mean, d_cov, d_cross), strict=True):
+        assert got.shape == want.shape
+        assert float(np.abs(got - want.numpy()).max()) <= 1e-12 * float(want.abs().max())
     for got, field in ((d_mean, "mean"), (d_cov, "cov"), (d_cross, "cross_cov")):
         J = torch.autograd.functional.jacobian(lambda z, f=field: getattr(pm(z), f), x)  # (7, ..., 7, Dk)
         per = torch.stack([J[b, ..., b, :] for b in range(7)]).movedim(-1, 1)  # (7, Dk, ...)

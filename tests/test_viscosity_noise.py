@@ -462,6 +462,16 @@ def test_discrepancy_field_from_repeated_actions():
     pts = np.vstack([rng.uniform([0.2, -30.0], [1.2, 30.0], (50, 2)), [LO, HI]])
     ref = field.at(torch.as_tensor(pts)).numpy()
     np.testing.assert_allclose([field.at_float(f, a) for f, a in pts], ref, rtol=1e-13, atol=1e-15)
+    # ... and so do the numpy form with its gradient (the action search's) and autograd's gradient
+    # (0 beyond a clamped side, passing on it: the box's corners are in pts)
+    u = torch.as_tensor(pts).clone().requires_grad_(True)
+    (g_ref,) = torch.autograd.grad(field.at(u).sum(), u)
+    v_np, g_np = field.at_with_grad_np(pts)
+    v_t, g_t = field.at_with_grad(torch.as_tensor(pts))
+    np.testing.assert_allclose(v_np, ref, rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(g_np, g_t.numpy(), rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(g_np, g_ref.numpy(), rtol=1e-12, atol=1e-14)
+    assert bool((g_ref[:50][(pts[:50, 0] > HI[0])][:, 0] == 0).all())
 
 
 def test_discrepancy_correlation_share_is_recovered():
@@ -690,7 +700,7 @@ def test_objective_value_and_grad_equal_autograd(kind, history):
         # (positive semidefinite, so that S stays positive definite)
         A = torch.randn(CK * E, CK * E, generator=gen, dtype=F64) / (CK * E)
         R = (A @ A.T).reshape(CK, E, CK, E).permute(0, 2, 1, 3).reshape(CK * CK, E * E)  # rows (p, i), cols (q, j)
-        obj.C_pair = obj.C_pair + 0.1 * float(obj.C_pair.abs().max()) * R
+        obj.set_pairs(obj.C_pair + 0.1 * float(obj.C_pair.abs().max()) * R)
         u = x.clone().requires_grad_(True)
         v_ref = obj(u)
         (g_ref,) = torch.autograd.grad(v_ref.sum(), u)
@@ -698,6 +708,32 @@ def test_objective_value_and_grad_equal_autograd(kind, history):
         torch.testing.assert_close(v, v_ref.detach(), rtol=1e-12, atol=1e-15)
         assert float(((g - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-8
 
+
+
+def test_objective_value_and_grad_refuses_bad_actions_and_takes_the_jittered_factor(biased_gp, monkeypatch):
+    """value_and_grad checks its input as __call__ does; where numpy finds S not positive definite
+    it takes __call__'s jittered Cholesky factor instead, with the same values."""
+    rb = _history(biased_gp, HISTORY[:3])
+    obj = rb.objective()
+    with pytest.raises(ShapeError):
+        obj.value_and_grad(torch.zeros(4, 3, dtype=F64))
+    with pytest.raises(NonFiniteError):
+        obj.value_and_grad(torch.tensor([[0.5, math.nan]], dtype=F64))
+    x = torch.tensor([[0.9, 11.0], [0.6, 0.0], [1.05, -20.0]], dtype=F64)
+    v, g = obj.value_and_grad(x)
+    assert v.shape == (3,) and g.shape == (3, 2)
+    v1, g1 = obj.value_and_grad(x[1])  # one action: shapes () and (2,)
+    # (a batch of one takes another BLAS kernel: the GP variance's k^T (B ⊙ Q) k, whose rounding
+    # is ~3e-10 of the signal variance through B's large entries, differs at that level)
+    assert v1.shape == () and g1.shape == (2,) and float(v1) == pytest.approx(float(v[1]), rel=1e-8)
+
+    def not_pd(a):
+        raise np.linalg.LinAlgError("not positive definite")
+
+    monkeypatch.setattr(np.linalg, "cholesky", not_pd)
+    v2, g2 = obj.value_and_grad(x)
+    torch.testing.assert_close(v2, v, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(g2, g, rtol=1e-10, atol=1e-13)
 
 
 def test_objective_value_and_grad_where_the_discrepancy_field_is_zero():

@@ -88,7 +88,7 @@ from ..errors import (
     NotPSDError,
     ShapeError,
 )
-from ..gaussian import Gaussian, cholesky
+from ..gaussian import Gaussian, as_tensor, check_finite, cholesky
 from ..models.moments import scalar_moments_np, scalar_moments_plan
 
 F64 = torch.float64
@@ -251,6 +251,8 @@ class ScaleField:
             lo, hi, torch.tensor([nf - 1, na - 1], dtype=F64) / (hi - lo), torch.tensor([nf - 2, na - 2]),
             torch.cat([self.f_nodes, self.a_nodes]), torch.tensor([0, nf]), self.var.reshape(-1),
             torch.tensor([0, na, 1, na + 1]), na))
+        object.__setattr__(self, "_geometry_np", tuple(g.detach().numpy() if isinstance(g, torch.Tensor) else g
+                                                       for g in self._geometry))
 
     def _cell(self, x: torch.Tensor):
         """The corner values (v00, v10, v01, v11) of the cell holding ``x`` (clamped to the node
@@ -284,6 +286,24 @@ class ScaleField:
         gf = ((1 - w) * (v10 - v00) + w * (v11 - v01)) * du
         ga = ((1 - u) * (v01 - v00) + u * (v11 - v10)) * dw
         return val, torch.stack([gf, ga], -1)
+
+    def at_with_grad_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`at_with_grad` in numpy for actions ``x`` ``(B, 2)``: ``(B,)`` and ``(B, 2)``
+        (the action search's inner loop; see :meth:`BiasedInformationObjective.value_and_grad`)."""
+        lo, hi, scale, last, nodes, offset, flat, corner, na = self._geometry_np
+        inside = ((x >= lo) & (x <= hi)).astype(x.dtype)
+        v = np.clip(x, lo, hi)
+        i = np.minimum(np.maximum(np.floor((v - lo) * scale).astype(np.int64), 0), last)  # (B, 2)
+        k = i + offset
+        left = nodes[k]
+        step = nodes[k + 1] - left
+        frac, dfrac = (v - left) / step, inside / step
+        u, w = frac[:, 0], frac[:, 1]
+        v00, v10, v01, v11 = flat[(i[:, 0] * na + i[:, 1])[:, None] + corner].T
+        val = (1 - u) * (1 - w) * v00 + u * (1 - w) * v10 + (1 - u) * w * v01 + u * w * v11
+        gf = ((1 - w) * (v10 - v00) + w * (v11 - v01)) * dfrac[:, 0]
+        ga = ((1 - u) * (v01 - v00) + u * (v11 - v10)) * dfrac[:, 1]
+        return val, np.stack([gf, ga], -1)
 
     def at_float(self, f: float, a: float) -> float:
         """:meth:`at` for one action given as floats (the filter's hot path; not differentiable)."""
@@ -1325,6 +1345,24 @@ class BiasedInformationObjective:
                 for d in range(C):
                     Cp[c, :, d] = left @ Sig[d]
             self.C_pair = Cp.reshape(C * K * C * K, E * E)
+            self.set_pairs(self.C_pair)
+
+    def set_pairs(self, C_pair: torch.Tensor) -> None:
+        """Set the pairs' table ``C_pair`` ``((C K)², E²)`` (built by the constructor; a test sets a
+        perturbed one) and derive :meth:`__call__`'s part of it. The quadratic term
+        Σ_pq a_p a_q ``C_pair[(p, q), (i, j)]`` is symmetric in (i, j) (by the symmetry
+        ``C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)]``), so for the value alone (the scoring of
+        ~700 candidates, where the arithmetic is the time and the pairs' GEMM grows as K²) only
+        its i <= j columns are multiplied, then copied out: 0.55 of the products. (Summing over
+        p <= q too would halve them again, but gathering those pairs cost more than it saved.)"""
+        E = self.E
+        self.C_pair = C_pair
+        ut = torch.triu_indices(E, E)
+        self.C_ut = C_pair[:, ut[0] * E + ut[1]].contiguous()  # ((C K)², E(E+1)/2)
+        full = torch.zeros(E, E, dtype=torch.long)
+        full[ut[0], ut[1]] = torch.arange(ut.shape[1])
+        full[ut[1], ut[0]] = torch.arange(ut.shape[1])
+        self._ut_full = full.reshape(-1)  # (E E): the column of each (i, j)
 
     @property
     def crease_nodes(self) -> tuple | None:
@@ -1350,96 +1388,121 @@ class BiasedInformationObjective:
         return self.actions
 
     def __call__(self, x: torch.Tensor) -> torch.Tensor:
-        return self._evaluate(x, grad=False)[0]
+        return self._evaluate(x)
 
     def value_and_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         r""":meth:`__call__` and its gradient in ``x``, ``(...)`` and ``(..., 2)``, in closed form.
 
         What the optimizer's inner loop calls: the same arithmetic as :meth:`__call__`, carried with
         its derivatives along the two action dims (the GP moments by
-        :meth:`~bayesense.models.moments.PartialMoments.jet`), then
+        :meth:`~bayesense.models.moments.PartialMoments.jet_np`), then
         :math:`\partial r = (2 w^\top \partial C - w^\top \partial S\, w) / \Sigma_{\theta\theta}`,
-        :math:`w = S^{-1} C`, and :math:`\partial I = \tfrac12 \partial r / (1 - r)`. No autograd graph:
-        at the optimizer's few starts its bookkeeping took more time than the arithmetic. Checked
+        :math:`w = S^{-1} C`, and :math:`\partial I = \tfrac12 \partial r / (1 - r)`. In numpy, with
+        the few products over the pseudo-inputs or the visited pairs and the Cholesky factor in
+        torch: at the optimizer's 8 starts the ~300 calls, not their arithmetic, are the time, and
+        a numpy call on these small arrays costs a third of a torch call (one evaluation: 0.5 ms
+        against 1.2 ms in torch without, 1.8 ms with an autograd graph's bookkeeping). Checked
         against autograd through :meth:`__call__` in ``tests/test_viscosity_noise.py``.
 
-        Evaluated in ``torch.inference_mode()`` (no autograd bookkeeping: ~20 % off each of the
-        optimizer's steps, which make ~700 small torch calls) and returned as normal tensors.
+        Raises:
+            ShapeError: ``x`` not ``(..., 2)``. NonFiniteError: NaN/inf actions.
         """
-        with torch.inference_mode():
-            value, grad = self._evaluate(x, grad=True)
-        return value.clone(), grad.clone()
+        x = as_tensor(x, name="action")
+        if x.shape[-1:] != (2,):
+            raise ShapeError(f"actions must be (..., 2) [frequency, angle], got shape {tuple(x.shape)}")
+        check_finite(x, "action")
+        batch = x.shape[:-1]
+        value, grad = self._value_and_grad_np(x.detach().reshape(-1, 2).numpy())
+        return torch.from_numpy(value).reshape(batch), torch.from_numpy(grad).reshape(*batch, 2)
 
-    def _evaluate(self, x: torch.Tensor, grad: bool):
-        """The MI at ``x``, and with ``grad`` its gradient (else None); each derivative ``d…`` is
-        the quantity of the same name differentiated along the action dims (a ``2`` axis after
-        the batch dims)."""
-        if grad:
-            m, _, dS_f, dC_f = self.partial.jet(x)  # dS_f (..., 2, E, E), dC_f (..., 2, 1, E)
-            dC_tf = dC_f[..., 0, :] * self.shrink  # (..., 2, E)
+    def _np_tables(self):
+        """numpy views of the cached terms for :meth:`_value_and_grad_np`, built on first use."""
+        t = getattr(self, "_np", None)
+        if t is None:
+            t = self._np = (self._cn.numpy(), self._ils2.numpy(), self._mix.numpy(), self._mix_g.numpy(),
+                            self.adjust.detach().numpy(), self.floor.numpy(), float(self.var_t), self.actions.numpy(),
+                            *((self.sX.numpy(), self.C_tb.numpy()) if self.K else (None, None)))
+        return t
+
+    def _value_and_grad_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`value_and_grad` for ``x`` ``(B, 2)``, checked; the arithmetic of :meth:`_evaluate`."""
+        cn, ils2, mix, mix_g, adjust, floor, vt, X, sX, C_tb = self._np_tables()
+        mean, Sf, Cu, dmt, dS_f, dC_f = self.partial.jet_np(x)
+        B, E, C = x.shape[0], self.E, len(self.comps)
+        C_tf = Cu[:, 0, :] * self.shrink  # (B, E) Cov[θ, f]
+        dC_tf = dC_f[:, :, 0, :] * self.shrink  # (B, 2, E)
+        vx, dvx = np.ones((B, C)), np.zeros((B, 2, C))
+        for c in self._scaled:  # v_c(x) clamped at 0, the gradient passing at 0 (torch's clamp_min)
+            v, g = self.comps[c].scale.at_with_grad_np(x)
+            vx[:, c] = np.maximum(v, 0.0)
+            dvx[:, :, c] = g * (v >= 0)[:, None]
+        P_bb = floor + (vx @ cn).reshape(B, E, E)
+        dP_bb = (dvx @ cn).reshape(B, 2, E, E)
+        if self.K:
+            d = x[:, None, :] - X  # (B, K, 2)
+            ew = np.exp(-0.5 * ((d * d) @ ils2))  # (B, K, Q)
+            p = ew @ mix  # (B, K, C)
+            sv = np.sqrt(vx)  # (B, C)
+            dp = -(d[..., None] * (ew @ mix_g).reshape(B, -1, 2, C))  # (B, K, 2, C)
+            pos = sv > 0
+            dsv = np.where(pos[:, None, :], 0.5 * dvx / np.where(pos, sv, 1.0)[:, None, :], 0.0)  # (B, 2, C)
+            a = (p * (sv[:, None, :] * sX)).transpose(0, 2, 1).reshape(B, -1)  # (B, C K), order (c, k)
+            da = (dp * sv[:, None, None, :] + p[:, :, None, :] * dsv[:, None, :, :]) * sX[:, None, :]
+            A = np.concatenate([a[:, None, :], da.transpose(0, 2, 3, 1).reshape(B, 2, -1)], 1)  # (B, 3, C K)
+            P_tbs = A @ C_tb  # (B, 3, E)
+            CK = a.shape[-1]
+            Q = (torch.from_numpy((A[:, :, :, None] * a[:, None, None, :]).reshape(B * 3, CK * CK))
+                 @ self.C_pair).numpy().reshape(B, 3, E, E)
+            P_tb, dP_tb = P_tbs[:, 0], P_tbs[:, 1:]
+            P_bb = P_bb + Q[:, 0]
+            Z = Q[:, 1:]
+            dP_bb = dP_bb + Z + Z.transpose(0, 1, 3, 2)
         else:
-            m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E) = Cov[u, f]
+            P_tb, dP_tb = np.zeros((B, E)), np.zeros((B, 2, E))
+        Kc = P_tb[:, :, None] * (C_tf / vt)[:, None, :]  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
+        S = Sf + adjust + P_bb + Kc + Kc.transpose(0, 2, 1)
+        Cv = C_tf + P_tb  # (B, E)
+        S = 0.5 * (S + S.transpose(0, 2, 1))
+        try:
+            np.linalg.cholesky(S)  # positive definite: w = S^-1 C by LU, as exact (13 µs against 60 µs in torch)
+            w = np.linalg.solve(S, Cv[:, :, None])[..., 0]  # (B, E)
+        except np.linalg.LinAlgError:  # not numerically: the jittered factor of __call__
+            L = cholesky(torch.from_numpy(S), name="S", warn=False)
+            w = torch.cholesky_solve(torch.from_numpy(Cv[:, :, None]), L)[..., 0].numpy()
+        r = (Cv * w).sum(-1) / vt
+        rc = np.minimum(r, 1 - 1e-15)
+        value = -0.5 * np.log1p(-rc)
+        dK = dP_tb[..., None] * (C_tf / vt)[:, None, None, :] + P_tb[:, None, :, None] * (dC_tf / vt)[:, :, None, :]
+        dS = dS_f + dP_bb + dK + dK.transpose(0, 1, 3, 2)  # (B, 2, E, E)
+        dC = dC_tf + dP_tb  # (B, 2, E)
+        wSw = ((dS @ w[:, None, :, None])[..., 0] * w[:, None, :]).sum(-1)  # (B, 2)
+        dr = (2.0 * (dC * w[:, None, :]).sum(-1) - wSw) / vt
+        return value, 0.5 * dr * ((r < 1 - 1e-15) / (1.0 - rc))[:, None]
+
+    def _evaluate(self, x: torch.Tensor):
+        """The MI at ``x`` ``(..., 2)``, differentiable (autograd) in ``x``."""
+        m = self.partial(x)  # cov (..., E, E), cross_cov (..., 1, E) = Cov[u, f]
         C_tf = m.cross_cov[..., 0, :] * self.shrink  # (..., E) Cov[θ, f]
         batch, E, C = x.shape[:-1], self.E, len(self.comps)
         # v_c(x), each scale field looked up once (1 for a component without one), clamped at 0
-        # with torch's convention for the gradient (it passes at 0)
+        vx = torch.ones(*batch, C, dtype=F64)
         if self._scaled:
-            vs, dvs = [], []
-            for c in self._scaled:
-                if grad:
-                    v, g = self.comps[c].scale.at_with_grad(x)
-                    dvs.append(g * (v >= 0).to(v.dtype).unsqueeze(-1))
-                else:
-                    v = self.comps[c].scale.at(x)
-                vs.append(v.clamp_min(0))
-            if len(self._scaled) == C:
-                vx = torch.stack(vs, -1)  # (..., C)
-                dvx = torch.stack(dvs, -1) if grad else None  # (..., 2, C)
-            else:
-                vx = torch.ones(*batch, C, dtype=F64)
-                vx[..., self._scaled] = torch.stack(vs, -1)
-                if grad:
-                    dvx = torch.zeros(*batch, 2, C, dtype=F64)
-                    dvx[..., self._scaled] = torch.stack(dvs, -1)
-        else:
-            vx, dvx = torch.ones(*batch, C, dtype=F64), (torch.zeros(*batch, 2, C, dtype=F64) if grad else None)
+            vs = torch.stack([self.comps[c].scale.at(x).clamp_min(0) for c in self._scaled], -1)
+            vx = vs if len(self._scaled) == C else vx.index_copy(-1, torch.tensor(self._scaled), vs)
         # K(x, x) + the new action's nugget, OFFSET_NUGGET tr K(x, x) / E + NUGGET_FLOOR, folded into
         # the components' matrices
         P_bb = self.floor + (vx @ self._cn).unflatten(-1, (E, E))
-        if grad:
-            dP_bb = (dvx @ self._cn).unflatten(-1, (E, E))  # (..., 2, E, E)
         if self.K:
             d = x.unsqueeze(-2) - self.actions  # (..., K, 2)
             ew = torch.exp(-0.5 * (d.pow(2) @ self._ils2))  # (..., K, Q) the SE terms
             p = ew @ self._mix  # (..., K, C) rho_c(x, X)
-            sv = vx.sqrt()  # (..., C)
-            a = (p * (sv.unsqueeze(-2) * self.sX)).transpose(-1, -2).flatten(-2)  # (..., C K), order (c, k)
-            if grad:
-                # d rho / dx = -d ⊙ (ew @ mix_g); d sqrt(v) = dv / (2 sqrt v), 0 where v = 0
-                # (autograd would give NaN there)
-                dp = -(d.unsqueeze(-1) * (ew @ self._mix_g).unflatten(-1, (2, C)))  # (..., K, 2, C)
-                dsv = torch.where((sv > 0).unsqueeze(-2), 0.5 * dvx / sv.clamp_min(1e-300).unsqueeze(-2),
-                                  torch.zeros_like(dvx))  # (..., 2, C)
-                da = ((dp * sv[..., None, None, :] + p.unsqueeze(-2) * dsv.unsqueeze(-3))
-                      * self.sX.unsqueeze(-2))  # (..., K, 2, C)
-                A = torch.cat([a.unsqueeze(-2), da.permute(*range(da.dim() - 3), -2, -1, -3).flatten(-2)],
-                              -2)  # (..., 3, C K): a and its two derivatives
-            else:
-                A = a.unsqueeze(-2)
-            # P_tb = a C_tb; the quadratic term a^T C a over the pairs (see __init__), and with the
-            # gradient Z' = (da ⊗ a) C_pair, d(a^T C a) = Z' + Z'^T by C_pair's symmetry
-            P_tbs = A @ self.C_tb  # (..., 1 or 3, E)
-            Q = ((A.unsqueeze(-1) * a[..., None, None, :]).flatten(-2) @ self.C_pair).unflatten(-1, (E, E))
-            P_tb = P_tbs[..., 0, :]
-            P_bb = P_bb + Q[..., 0, :, :]
-            if grad:
-                dP_tb = P_tbs[..., 1:, :]  # (..., 2, E)
-                Z = Q[..., 1:, :, :]
-                dP_bb = dP_bb + Z + Z.transpose(-1, -2)
+            a = (p * (vx.sqrt().unsqueeze(-2) * self.sX)).transpose(-1, -2).flatten(-2)  # (..., C K), order (c, k)
+            # P_tb = a C_tb and the quadratic term a^T C a as one GEMM over the pairs (see set_pairs)
+            P_tb = a @ self.C_tb  # (..., E)
+            ut = (a.unsqueeze(-1) * a.unsqueeze(-2)).flatten(-2) @ self.C_ut  # (..., E(E+1)/2)
+            P_bb = P_bb + ut.index_select(-1, self._ut_full).unflatten(-1, (E, E))
         else:
             P_tb = torch.zeros_like(C_tf)
-            if grad:
-                dP_tb = torch.zeros_like(dC_tf)
         vt = self.var_t
         K = P_tb.unsqueeze(-1) * (C_tf / vt).unsqueeze(-2)  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
         S = m.cov + self.adjust + P_bb + K + K.transpose(-1, -2)
@@ -1447,20 +1510,7 @@ class BiasedInformationObjective:
         L = cholesky(0.5 * (S + S.transpose(-1, -2)), name="S", warn=False)
         z = torch.linalg.solve_triangular(L, C.unsqueeze(-1), upper=False)  # (..., E, 1)
         r = z[..., 0].pow(2).sum(-1) / vt
-        rc = r.clamp_max(1 - 1e-15)
-        value = -0.5 * torch.log1p(-rc)
-        if not grad:
-            return value, None
-        dK = (dP_tb.unsqueeze(-1) * (C_tf / vt)[..., None, None, :]
-              + P_tb[..., None, :, None] * (dC_tf / vt).unsqueeze(-2))  # (..., 2, E, E)
-        dS = dS_f + dP_bb + dK + dK.transpose(-1, -2)
-        dC = dC_tf + dP_tb  # (..., 2, E)
-        w = torch.linalg.solve_triangular(L.transpose(-1, -2), z, upper=True)  # (..., E, 1) S^-1 C
-        wv = w[..., 0]
-        dr = (2.0 * (dC * wv.unsqueeze(-2)).sum(-1)
-              - (wv.unsqueeze(-2).unsqueeze(-2) @ dS @ w.unsqueeze(-3))[..., 0, 0]) / vt  # (..., 2)
-        live = (r < 1 - 1e-15).to(r.dtype)  # clamp_max
-        return value, 0.5 * dr * (live / (1.0 - rc)).unsqueeze(-1)
+        return -0.5 * torch.log1p(-r.clamp_max(1 - 1e-15))
 
 
 def whitening_of(gp) -> NoiseWhitening | None:

@@ -257,6 +257,50 @@ class PartialMoments:
         """
         return self._evaluate(x, grad=True)
 
+    @functools.cached_property
+    def _np_tables(self):
+        """:meth:`jet_np`'s tables: numpy views of the cached terms (the GEMM operands stay torch)."""
+        p = self.gp.params
+        zt = self._zt_aug.detach()
+        Dk = len(self.k_idx)
+        return (self._zc.detach().numpy(), self.lsk.detach().numpy(), zt[:Dk].numpy(), zt[Dk].numpy(),
+                self._G.detach(), self.BQ_u.detach(), float(p.signal_var) + float(p.noise_var),
+                p.mean_const.detach().numpy(), np.eye(p.output_dim))
+
+    def jet_np(self, x: np.ndarray):
+        """:meth:`jet` in numpy for a few known inputs ``x`` ``(B, Dk)`` (float64, finite: not
+        checked): ``(mean (B, E), cov (B, E, E), cross_cov (B, Du, E), d_mean (B, Dk, E),
+        d_cov (B, Dk, E, E), d_cross (B, Dk, Du, E))``, the same arithmetic as :meth:`jet`.
+
+        What an optimizer's inner loop calls at its ~8 starts: there the time is the calls, not
+        their arithmetic, and a numpy call on these small arrays costs a third of a torch call.
+        The two products with ``U`` rows go through torch (zero-copy), whose thread setting the
+        CLI pins and whose GEMM is faster here.
+        """
+        zc, lsk, zt, zn, G, BQ, var0, mc, eye = self._np_tables
+        B, Dk = x.shape
+        E, r, Du = eye.shape[0], self._r, len(self.u_idx)
+        xt = (x - zc) / lsk  # (B, Dk)
+        kx = np.exp(np.minimum(xt @ zt + zn - 0.5 * (xt * xt).sum(-1, keepdims=True), 0.0))  # (B, U)
+        dkx = kx[:, None, :] * (zt - xt[:, :, None]) / lsk[:, None]  # (B, Dk, U)
+        rows = np.concatenate([kx[:, None, :], dkx], 1)  # (B, 1 + Dk, U)
+        lin = (torch.from_numpy(rows.reshape(B * (1 + Dk), -1)) @ G).numpy().reshape(B, 1 + Dk, -1)
+        mt = lin[:, 0, :E]
+        T = lin[:, 0, E:E + r * E].reshape(B, r, E)
+        C = lin[:, 0, E + r * E:].reshape(B, Du, E)
+        kB = (torch.from_numpy(kx) @ BQ).numpy()
+        bQb = T.transpose(0, 2, 1) @ T
+        S = bQb - mt[:, :, None] * mt[:, None, :] + (var0 - (kB * kx).sum(-1))[:, None, None] * eye
+        S = 0.5 * (S + S.transpose(0, 2, 1))
+        dmt = lin[:, 1:, :E]  # (B, Dk, E)
+        dT = lin[:, 1:, E:E + r * E].reshape(B, Dk, r, E)
+        dC = lin[:, 1:, E + r * E:].reshape(B, Dk, Du, E)
+        X = T.transpose(0, 2, 1)[:, None] @ dT  # (B, Dk, E, E)
+        dtr = 2.0 * (dkx * kB[:, None, :]).sum(-1)  # (B, Dk)
+        md = mt[:, None, :, None] * dmt[:, :, None, :]  # (B, Dk, E, E): mt dmt^T
+        dS = X + X.transpose(0, 1, 3, 2) - md - md.transpose(0, 1, 3, 2) - dtr[..., None, None] * eye
+        return mc + mt, S, C, dmt, dS, dC
+
     def _evaluate(self, x: torch.Tensor, grad: bool):
         p = self.gp.params
         x = as_tensor(x, name="known inputs")
