@@ -462,14 +462,12 @@ def test_discrepancy_field_from_repeated_actions():
     pts = np.vstack([rng.uniform([0.2, -30.0], [1.2, 30.0], (50, 2)), [LO, HI]])
     ref = field.at(torch.as_tensor(pts)).numpy()
     np.testing.assert_allclose([field.at_float(f, a) for f, a in pts], ref, rtol=1e-13, atol=1e-15)
-    # ... and so do the numpy form with its gradient (the action search's) and autograd's gradient
+    # ... and so does the numpy form, whose gradient (the action search's) is autograd's through at
     # (0 beyond a clamped side, passing on it: the box's corners are in pts)
     u = torch.as_tensor(pts).clone().requires_grad_(True)
     (g_ref,) = torch.autograd.grad(field.at(u).sum(), u)
     v_np, g_np = field.at_with_grad_np(pts)
-    v_t, g_t = field.at_with_grad(torch.as_tensor(pts))
     np.testing.assert_allclose(v_np, ref, rtol=1e-13, atol=1e-15)
-    np.testing.assert_allclose(g_np, g_t.numpy(), rtol=1e-13, atol=1e-15)
     np.testing.assert_allclose(g_np, g_ref.numpy(), rtol=1e-12, atol=1e-14)
     assert bool((g_ref[:50][(pts[:50, 0] > HI[0])][:, 0] == 0).all())
 

@@ -256,40 +256,30 @@ class ScaleField:
 
     def _cell(self, x: torch.Tensor):
         """The corner values (v00, v10, v01, v11) of the cell holding ``x`` (clamped to the node
-        range), the fractional position (u, w) in it, and du/dx_f, dw/dx_φ (0 beyond a clamped
-        side, as torch's clamp: the gradient passes on its bounds, not beyond them)."""
+        range) and the fractional position (u, w) in it; differentiable in ``x``."""
         lo, hi, scale, last, nodes, offset, flat, corner, na = self._geometry
-        inside = ((x >= lo) & (x <= hi)).to(x.dtype)
         v = torch.clamp(x, lo, hi)
         i = torch.minimum(torch.floor((v.detach() - lo) * scale).long().clamp_min(0), last)  # (..., 2)
         k = i + offset
         left = nodes[k]
-        step = nodes[k + 1] - left
-        frac, dfrac = ((v - left) / step).unbind(-1), (inside / step).unbind(-1)
+        frac = ((v - left) / (nodes[k + 1] - left)).unbind(-1)
         corners = flat[(i[..., 0] * na + i[..., 1]).unsqueeze(-1) + corner].unbind(-1)
-        return corners, frac[0], frac[1], dfrac[0], dfrac[1]
+        return corners, frac[0], frac[1]
 
     def at(self, x: torch.Tensor) -> torch.Tensor:
         """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""
-        return self._bilinear(*self._cell(x)[:3])
+        return self._bilinear(*self._cell(x))
 
     @staticmethod
     def _bilinear(corners, u, w):
         v00, v10, v01, v11 = corners
         return (1 - u) * (1 - w) * v00 + u * (1 - w) * v10 + (1 - u) * w * v01 + u * w * v11
 
-    def at_with_grad(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`at` and its gradient in ``x``: ``(...)`` and ``(..., 2)``."""
-        corners, u, w, du, dw = self._cell(x)
-        v00, v10, v01, v11 = corners
-        val = self._bilinear(corners, u, w)
-        gf = ((1 - w) * (v10 - v00) + w * (v11 - v01)) * du
-        ga = ((1 - u) * (v01 - v00) + u * (v11 - v10)) * dw
-        return val, torch.stack([gf, ga], -1)
-
     def at_with_grad_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """:meth:`at_with_grad` in numpy for actions ``x`` ``(B, 2)``: ``(B,)`` and ``(B, 2)``
-        (the action search's inner loop; see :meth:`BiasedInformationObjective.value_and_grad`)."""
+        """:meth:`at` and its gradient in ``x``, in numpy, for actions ``x`` ``(B, 2)``: ``(B,)`` and
+        ``(B, 2)``, the gradient 0 beyond a clamped side and passing on it, as autograd's through
+        :meth:`at` (the action search's inner loop; see
+        :meth:`BiasedInformationObjective.value_and_grad`)."""
         lo, hi, scale, last, nodes, offset, flat, corner, na = self._geometry_np
         inside = ((x >= lo) & (x <= hi)).astype(x.dtype)
         v = np.clip(x, lo, hi)
@@ -366,17 +356,6 @@ class OffsetComponent:
         """Correlation ρ(x, X) of the offsets (before the scale), broadcast over the last dim."""
         d2 = (x - X).pow(2)
         return sum(wt * torch.exp(-0.5 * (d2 / l2).sum(-1)) for wt, l2 in self._mixture())
-
-    def corr_with_grad(self, x: torch.Tensor, X: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        """:meth:`corr` for ``x`` ``(..., 1, 2)`` against ``X`` ``(K, 2)``, and its gradient in ``x``:
-        ``(..., K)`` and ``(..., 2, K)``."""
-        d = x - X  # (..., K, 2)
-        k = g = 0.0
-        for wt, l2 in self._mixture():
-            kc = wt * torch.exp(-0.5 * (d.pow(2) / l2).sum(-1))
-            k = k + kc
-            g = g - kc.unsqueeze(-2) * (d / l2).transpose(-1, -2)  # (..., 2, K)
-        return k, g
 
     def corr_np(self, x: np.ndarray, X: np.ndarray) -> np.ndarray:
         """:meth:`corr` in numpy (the filter's hot path)."""
@@ -1308,9 +1287,9 @@ class BiasedInformationObjective:
         self.cov_nug = [comp.cov + OFFSET_NUGGET * comp.cov.diagonal().mean() * eye for comp in self.comps]
         self.floor = NUGGET_FLOOR * eye
         C = run.C
-        # the components as stacked tables, so that one evaluation costs a fixed number of torch
-        # calls whatever the number of components (at the optimizer's 8 starts the calls' overhead,
-        # not their arithmetic, is the time): the K(x, x) + nugget matrices (C, E E); the mixture
+        # the components as stacked tables, so that the number of calls of one evaluation does not
+        # grow with the components but for one lookup per scale field (at the optimizer's 8 starts
+        # the calls, not their arithmetic, are the time): the K(x, x) + nugget matrices (C, E E); the mixture
         # of SE terms of every correlation, rho_c = exp(-½ d² ⋅ ils2) @ mix (RunBelief's tables);
         # for its gradient, mix_g[q, (dim, c)] = ils2[dim, q] mix[q, c]
         self._cn = torch.stack(self.cov_nug).reshape(C, E * E)
@@ -1400,8 +1379,9 @@ class BiasedInformationObjective:
         :math:`w = S^{-1} C`, and :math:`\partial I = \tfrac12 \partial r / (1 - r)`. In numpy, with
         the few products over the pseudo-inputs or the visited pairs and the Cholesky factor in
         torch: at the optimizer's 8 starts the ~300 calls, not their arithmetic, are the time, and
-        a numpy call on these small arrays costs a third of a torch call (one evaluation: 0.5 ms
-        against 1.2 ms in torch without, 1.8 ms with an autograd graph's bookkeeping). Checked
+        a numpy call on these small arrays costs a third of a torch call (one evaluation at 8
+        starts and 10 visited actions: 0.7 ms, against 1.2 ms for the same steps in torch in
+        inference mode and 1.7 ms outside it). Checked
         against autograd through :meth:`__call__` in ``tests/test_viscosity_noise.py``.
 
         Raises:
@@ -1464,7 +1444,7 @@ class BiasedInformationObjective:
         Cv = C_tf + P_tb  # (B, E)
         S = 0.5 * (S + S.transpose(0, 2, 1))
         try:
-            np.linalg.cholesky(S)  # positive definite: w = S^-1 C by LU, as exact (13 µs against 60 µs in torch)
+            np.linalg.cholesky(S)  # positive definite: w = S^-1 C by LU (with the check, 31 µs at 8 starts against 46 µs in torch)
             w = np.linalg.solve(S, Cv[:, :, None])[..., 0]  # (B, E)
         except np.linalg.LinAlgError:  # not numerically: the jittered factor of __call__
             L = cholesky(torch.from_numpy(S), name="S", warn=False)

@@ -189,8 +189,8 @@ class PartialMoments:
         # products: ~1.7 ms less per selection of the viscosity model. Against an extended-precision
         # reference on the shipped viscosity model, Q_u is within 5e-16 of its largest entry either
         # way, and k^T (B ⊙ Q_u) k within 2–4e-10 of the signal variance with F as with the dense
-        # form, whose error, from B's large entries, is 2–3e-10). Otherwise, and for a belief wide against the
-        # lengthscale, F holds the eigenpairs above 1e-14 of the largest of the dense Q_u.
+        # form, whose error, from B's large entries, is 2–3e-10). Otherwise, and for a belief wide
+        # against the lengthscale, F holds the eigenpairs above 1e-14 of the largest of the dense Q_u.
         self.FQ_u = _series_factor(Zu[:, 0] - mean_u[0], float(cov_u[0, 0]), float(ls2u[0]),
                                    p.signal_var) if Du == 1 else None
         if self.FQ_u is None:
@@ -226,7 +226,7 @@ class PartialMoments:
 
     @functools.cached_property
     def Q_u(self) -> torch.Tensor:
-        """``(U, U)`` :math:`E[k_u(z) k_u(z)^\top]` over the belief, in closed form (dense; with one
+        r"""``(U, U)`` :math:`E[k_u(z) k_u(z)^\top]` over the belief, in closed form (dense; with one
         uncertain dim the evaluation uses the factor ``FQ_u`` instead)."""
         p = self.gp.params
         W, ls2u = self._W, self._ls2u
