@@ -690,15 +690,15 @@ def test_objective_value_and_grad_equal_autograd(kind, history):
     scale = g_ref.abs().amax(0)
     assert float(((g - g_ref).abs() / scale).max()) <= 1e-8
     if history:
-        # the offsets' quadratic term in general position: the filter's states happen to give
-        # symmetric E×E blocks, so perturb C_pair by a random matrix that keeps only the symmetry
-        # C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)] that the closed form relies on
+        # a second pairs' table: the objective's closed form relies on the symmetry
+        # C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)] alone, so perturb the table by a random
+        # matrix that has it (positive semidefinite, so that S stays positive definite)
         E = obj.E
-        CK = math.isqrt(obj.C_pair.shape[0])
-        # (positive semidefinite, so that S stays positive definite)
+        table = obj.pairs_table()
+        CK = math.isqrt(table.shape[0])
         A = torch.randn(CK * E, CK * E, generator=gen, dtype=F64) / (CK * E)
         R = (A @ A.T).reshape(CK, E, CK, E).permute(0, 2, 1, 3).reshape(CK * CK, E * E)  # rows (p, i), cols (q, j)
-        obj.set_pairs(obj.C_pair + 0.1 * float(obj.C_pair.abs().max()) * R)
+        obj.set_pairs(table + 0.1 * float(table.abs().max()) * R)
         u = x.clone().requires_grad_(True)
         v_ref = obj(u)
         (g_ref,) = torch.autograd.grad(v_ref.sum(), u)
@@ -722,8 +722,12 @@ def test_objective_value_and_grad_refuses_bad_actions_and_takes_the_jittered_fac
     assert v.shape == (3,) and g.shape == (3, 2)
     v1, g1 = obj.value_and_grad(x[1])  # one action: shapes () and (2,)
     # (a batch of one takes another BLAS kernel: the GP variance's k^T (B ⊙ Q) k, whose rounding
-    # is ~3e-10 of the signal variance through B's large entries, differs at that level)
+    # is ~3e-10 of the signal variance through B's large entries, differs at that level; on the
+    # shipped model the MI then differs by up to 1.3e-8 relative, here by less)
     assert v1.shape == () and g1.shape == (2,) and float(v1) == pytest.approx(float(v[1]), rel=1e-8)
+    v0, g0 = obj.value_and_grad(torch.zeros(0, 2, dtype=F64))  # no actions: empty results
+    assert v0.shape == (0,) and g0.shape == (0, 2)
+    torch.testing.assert_close(obj(torch.zeros(3, 0, 2, dtype=F64)), torch.zeros(3, 0, dtype=F64))
 
     def not_pd(a):
         raise np.linalg.LinAlgError("not positive definite")

@@ -1316,32 +1316,37 @@ class BiasedInformationObjective:
             # the quadratic term a^T C a with a the candidate's C K scalars, as one GEMM on the
             # pairs a_(c,k) a_(d,l): C_pair[((c, k), (d, l)), (i, j)] = (Σ_c M[k, :, l, :] Σ_d)[i, j]
             # (on 647 candidates 1.3 ms against 6.6 ms for the two-stage contraction before).
-            # It has the symmetry C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)].
+            # It has the symmetry C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)]; see set_pairs.
             Mb = M4.reshape(K, E, K, E).permute(0, 2, 1, 3)  # (K, K, E, E): the blocks M[k, :, l, :]
             Cp = torch.empty(C, K, C, K, E, E, dtype=F64)
             for c in range(C):
                 left = Sig[c] @ Mb
                 for d in range(C):
                     Cp[c, :, d] = left @ Sig[d]
-            self.C_pair = Cp.reshape(C * K * C * K, E * E)
-            self.set_pairs(self.C_pair)
+            self.set_pairs(Cp.reshape(C * K * C * K, E * E))
 
     def set_pairs(self, C_pair: torch.Tensor) -> None:
-        """Set the pairs' table ``C_pair`` ``((C K)², E²)`` (built by the constructor; a test sets a
-        perturbed one) and derive :meth:`__call__`'s part of it. The quadratic term
-        Σ_pq a_p a_q ``C_pair[(p, q), (i, j)]`` is symmetric in (i, j) (by the symmetry
-        ``C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)]``), so for the value alone (the scoring of
-        ~700 candidates, where the arithmetic is the time and the pairs' GEMM grows as K²) only
-        its i <= j columns are multiplied, then copied out: 0.55 of the products. (Summing over
-        p <= q too would halve them again, but gathering those pairs cost more than it saved.)"""
+        """Set the pairs' table from ``C_pair`` ``((C K)², E²)`` (the constructor's; a test sets a
+        perturbed one), which must have the symmetry ``C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)]``.
+
+        By it the quadratic term P = Σ_pq a_p a_q ``C_pair[(p, q)]`` is symmetric in (i, j), and
+        its derivative is Z + Zᵀ with Z = Σ_pq da_p a_q ``C_pair[(p, q)]``. Both need only
+        ``C_sym[(p, q), (i, j)] = C_pair[(p, q), (i, j)] + C_pair[(p, q), (j, i)]`` on i <= j:
+        P = ½ (a ⊗ a) C_sym and Z + Zᵀ = (da ⊗ a) C_sym, each copied out to the full E×E. One
+        table of E(E+1)/2 columns instead of E²: 0.55 of the products and of the memory (the
+        scoring of ~700 candidates is arithmetic-bound, and the table grows as K²)."""
         E = self.E
-        self.C_pair = C_pair
         ut = torch.triu_indices(E, E)
-        self.C_ut = C_pair[:, ut[0] * E + ut[1]].contiguous()  # ((C K)², E(E+1)/2)
+        self.C_sym = (C_pair[:, ut[0] * E + ut[1]] + C_pair[:, ut[1] * E + ut[0]]).contiguous()  # ((C K)², E(E+1)/2)
         full = torch.zeros(E, E, dtype=torch.long)
         full[ut[0], ut[1]] = torch.arange(ut.shape[1])
         full[ut[1], ut[0]] = torch.arange(ut.shape[1])
         self._ut_full = full.reshape(-1)  # (E E): the column of each (i, j)
+
+    def pairs_table(self) -> torch.Tensor:
+        """The part of ``C_pair`` symmetric in (i, j), ``((C K)², E²)``: all that the objective
+        depends on (None without visited actions)."""
+        return 0.5 * self.C_sym[:, self._ut_full] if self.K else None
 
     @property
     def crease_nodes(self) -> tuple | None:
@@ -1392,6 +1397,8 @@ class BiasedInformationObjective:
             raise ShapeError(f"actions must be (..., 2) [frequency, angle], got shape {tuple(x.shape)}")
         check_finite(x, "action")
         batch = x.shape[:-1]
+        if x.numel() == 0:
+            return torch.zeros(batch, dtype=F64), torch.zeros(*batch, 2, dtype=F64)
         value, grad = self._value_and_grad_np(x.detach().reshape(-1, 2).numpy())
         return torch.from_numpy(value).reshape(batch), torch.from_numpy(grad).reshape(*batch, 2)
 
@@ -1401,12 +1408,13 @@ class BiasedInformationObjective:
         if t is None:
             t = self._np = (self._cn.numpy(), self._ils2.numpy(), self._mix.numpy(), self._mix_g.numpy(),
                             self.adjust.detach().numpy(), self.floor.numpy(), float(self.var_t), self.actions.numpy(),
-                            *((self.sX.numpy(), self.C_tb.numpy()) if self.K else (None, None)))
+                            *((self.sX.numpy(), self.C_tb.numpy(), self._ut_full.numpy()) if self.K
+                              else (None, None, None)))
         return t
 
     def _value_and_grad_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`value_and_grad` for ``x`` ``(B, 2)``, checked; the arithmetic of :meth:`_evaluate`."""
-        cn, ils2, mix, mix_g, adjust, floor, vt, X, sX, C_tb = self._np_tables()
+        cn, ils2, mix, mix_g, adjust, floor, vt, X, sX, C_tb, ut_full = self._np_tables()
         mean, Sf, Cu, dmt, dS_f, dC_f = self.partial.jet_np(x)
         B, E, C = x.shape[0], self.E, len(self.comps)
         C_tf = Cu[:, 0, :] * self.shrink  # (B, E) Cov[θ, f]
@@ -1431,12 +1439,12 @@ class BiasedInformationObjective:
             A = np.concatenate([a[:, None, :], da.transpose(0, 2, 3, 1).reshape(B, 2, -1)], 1)  # (B, 3, C K)
             P_tbs = A @ C_tb  # (B, 3, E)
             CK = a.shape[-1]
+            # ½ (a ⊗ a) C_sym and (da ⊗ a) C_sym = d(a^T C a), see set_pairs
             Q = (torch.from_numpy((A[:, :, :, None] * a[:, None, None, :]).reshape(B * 3, CK * CK))
-                 @ self.C_pair).numpy().reshape(B, 3, E, E)
+                 @ self.C_sym).numpy()[:, ut_full].reshape(B, 3, E, E)
             P_tb, dP_tb = P_tbs[:, 0], P_tbs[:, 1:]
-            P_bb = P_bb + Q[:, 0]
-            Z = Q[:, 1:]
-            dP_bb = dP_bb + Z + Z.transpose(0, 1, 3, 2)
+            P_bb = P_bb + 0.5 * Q[:, 0]
+            dP_bb = dP_bb + Q[:, 1:]
         else:
             P_tb, dP_tb = np.zeros((B, E)), np.zeros((B, 2, E))
         Kc = P_tb[:, :, None] * (C_tf / vt)[:, None, :]  # Cov[b, f] = Σ_bθ Σ_θθ⁻¹ C_θf
@@ -1479,7 +1487,7 @@ class BiasedInformationObjective:
             a = (p * (vx.sqrt().unsqueeze(-2) * self.sX)).transpose(-1, -2).flatten(-2)  # (..., C K), order (c, k)
             # P_tb = a C_tb and the quadratic term a^T C a as one GEMM over the pairs (see set_pairs)
             P_tb = a @ self.C_tb  # (..., E)
-            ut = (a.unsqueeze(-1) * a.unsqueeze(-2)).flatten(-2) @ self.C_ut  # (..., E(E+1)/2)
+            ut = 0.5 * ((a.unsqueeze(-1) * a.unsqueeze(-2)).flatten(-2) @ self.C_sym)  # (..., E(E+1)/2)
             P_bb = P_bb + ut.index_select(-1, self._ut_full).unflatten(-1, (E, E))
         else:
             P_tb = torch.zeros_like(C_tf)
