@@ -268,11 +268,7 @@ class ScaleField:
 
     def at(self, x: torch.Tensor) -> torch.Tensor:
         """Variance at actions ``x`` ``(..., 2)`` → ``(...)``; differentiable in ``x``."""
-        return self._bilinear(*self._cell(x))
-
-    @staticmethod
-    def _bilinear(corners, u, w):
-        v00, v10, v01, v11 = corners
+        (v00, v10, v01, v11), u, w = self._cell(x)
         return (1 - u) * (1 - w) * v00 + u * (1 - w) * v10 + (1 - u) * w * v01 + u * w * v11
 
     def at_with_grad_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -1284,18 +1280,18 @@ class BiasedInformationObjective:
         self.adjust = run._adjust
         self.actions = run.actions
         eye = torch.eye(E, dtype=F64)
-        self.cov_nug = [comp.cov + OFFSET_NUGGET * comp.cov.diagonal().mean() * eye for comp in self.comps]
+        cov_nug = [comp.cov + OFFSET_NUGGET * comp.cov.diagonal().mean() * eye for comp in self.comps]
         self.floor = NUGGET_FLOOR * eye
         C = run.C
         # the components as stacked tables, so that the number of calls of one evaluation does not
         # grow with the components but for one lookup per scale field (at the optimizer's 8 starts
         # the calls, not their arithmetic, are the time): the K(x, x) + nugget matrices (C, E E); the mixture
         # of SE terms of every correlation, rho_c = exp(-½ d² ⋅ ils2) @ mix (RunBelief's tables);
-        # for its gradient, mix_g[q, (dim, c)] = ils2[dim, q] mix[q, c]
-        self._cn = torch.stack(self.cov_nug).reshape(C, E * E)
+        # for its gradient (value_and_grad), mix_g[q, (dim, c)] = ils2[dim, q] mix[q, c]
+        self._cn = torch.stack(cov_nug).reshape(C, E * E)
         self._ils2 = torch.from_numpy(run._ils2)  # (2, Q)
         self._mix = torch.from_numpy(run._mix)  # (Q, C)
-        self._mix_g = (self._ils2.unsqueeze(-1) * self._mix.unsqueeze(0)).permute(1, 0, 2).reshape(-1, 2 * C)
+        mix_g = (run._ils2[:, :, None] * run._mix[None]).transpose(1, 0, 2).reshape(-1, 2 * C)
         self._scaled = [c for c, comp in enumerate(self.comps) if comp.scale is not None]
         if K:
             self.sX = torch.from_numpy(run._sv.copy())  # (K, C) sqrt v_c(X)
@@ -1324,6 +1320,10 @@ class BiasedInformationObjective:
                 for d in range(C):
                     Cp[c, :, d] = left @ Sig[d]
             self.set_pairs(Cp.reshape(C * K * C * K, E * E))
+        # numpy views of the above for value_and_grad
+        self._np = (self._cn.numpy(), run._ils2, run._mix, mix_g, self.adjust.detach().numpy(), self.floor.numpy(),
+                    float(self.var_t), self.actions.numpy(),
+                    *((self.sX.numpy(), self.C_tb.numpy(), self._ut_full.numpy()) if K else (None, None, None)))
 
     def set_pairs(self, C_pair: torch.Tensor) -> None:
         """Set the pairs' table from ``C_pair`` ``((C K)², E²)`` (the constructor's; a test sets a
@@ -1402,20 +1402,10 @@ class BiasedInformationObjective:
         value, grad = self._value_and_grad_np(x.detach().reshape(-1, 2).numpy())
         return torch.from_numpy(value).reshape(batch), torch.from_numpy(grad).reshape(*batch, 2)
 
-    def _np_tables(self):
-        """numpy views of the cached terms for :meth:`_value_and_grad_np`, built on first use."""
-        t = getattr(self, "_np", None)
-        if t is None:
-            t = self._np = (self._cn.numpy(), self._ils2.numpy(), self._mix.numpy(), self._mix_g.numpy(),
-                            self.adjust.detach().numpy(), self.floor.numpy(), float(self.var_t), self.actions.numpy(),
-                            *((self.sX.numpy(), self.C_tb.numpy(), self._ut_full.numpy()) if self.K
-                              else (None, None, None)))
-        return t
-
     def _value_and_grad_np(self, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`value_and_grad` for ``x`` ``(B, 2)``, checked; the arithmetic of :meth:`_evaluate`."""
-        cn, ils2, mix, mix_g, adjust, floor, vt, X, sX, C_tb, ut_full = self._np_tables()
-        mean, Sf, Cu, dmt, dS_f, dC_f = self.partial.jet_np(x)
+        cn, ils2, mix, mix_g, adjust, floor, vt, X, sX, C_tb, ut_full = self._np
+        _, Sf, Cu, dmt, dS_f, dC_f = self.partial.jet_np(x)
         B, E, C = x.shape[0], self.E, len(self.comps)
         C_tf = Cu[:, 0, :] * self.shrink  # (B, E) Cov[θ, f]
         dC_tf = dC_f[:, :, 0, :] * self.shrink  # (B, 2, E)
