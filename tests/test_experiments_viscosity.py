@@ -91,7 +91,8 @@ def update_tol(S: torch.Tensor, *terms: float) -> float:
 
 
 def record_run(gp, cst, actions, seed):
-    """The features an identically seeded rig records for ``actions`` (the run's own code path)."""
+    """The features an identically seeded rig records for ``actions`` (the run's own code path);
+    ``cst`` a viscosity or a :class:`~bayesense.sim.bottle.Liquid`."""
     from bayesense.features.tactile import features_from_texels
     from bayesense.sim.bottle import BottleRig, BottleSession
 
@@ -213,15 +214,22 @@ def test_run_bad_input(gp, kw, error):
 def test_run_with_a_given_density(gp):
     """``density_kg_m3`` sets the bottle's liquid: the built-in 30 cSt mix's own density gives the
     default run exactly; another density moves the slosh mode and so the observations."""
-    from bayesense.sim.bottle import MIX_30
+    from bayesense.sim.bottle import MIX_30, Liquid
 
     key = lambda r: [(s.frequency_hz, s.angle_deg, s.mean, s.variance) for s in r.steps]  # noqa: E731
     base = V.run_estimation(gp, 30.0, "random", 3, seed=5)
     same = V.run_estimation(gp, 30.0, "random", 3, seed=5, density_kg_m3=MIX_30.density_kg_m3)
     assert key(same) == key(base) and same.true_log10_cst == base.true_log10_cst
     light = V.run_estimation(gp, 30.0, "random", 3, seed=5, density_kg_m3=900.0)
-    assert [s.frequency_hz for s in light.steps] == [s.frequency_hz for s in base.steps]  # same random actions
+    actions = [(s.frequency_hz, s.angle_deg) for s in light.steps]
+    assert actions == [(s.frequency_hz, s.angle_deg) for s in base.steps]  # same random actions
     assert [s.mean for s in light.steps] != [s.mean for s in base.steps]
+    # the recordings are bitwise those of a rig shaking a 30 cSt liquid of 900 kg/m³, not of the mix
+    ys = record_run(gp, Liquid("30 cSt, 900 kg/m³", 30.0, 900.0), actions, 5)
+    for rec, x, y in zip(light.steps, actions, ys, strict=True):
+        assert np.array_equal(rec.observation, V.model_observation(gp, y, x).numpy())
+    for rec, x, y in zip(base.steps, actions, record_run(gp, MIX_30, actions, 5), strict=True):
+        assert np.array_equal(rec.observation, V.model_observation(gp, y, x).numpy())
 
 
 @pytest.mark.parametrize("rho", [float("nan"), -1.0, 0.0, "heavy", 50.0])

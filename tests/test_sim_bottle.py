@@ -165,8 +165,10 @@ def test_static_moment_is_that_of_the_liquid_with_a_level_surface(liq):
     """Held still at a tilt ϑ, the hand's moment about the grip centre is the weight's moment about
     it. The reference is the real system: the bottle, and the liquid with a level free surface,
     whose c.g. moves by −R² tan ϑ / 4h across the tank and R² tan² ϑ / 8h up (exact for a cylinder
-    while the surface meets neither end). The one-mode model carries the shift to 1.3 %, which sets
-    the tolerance; m0 at h/2 instead of Dodge's h0 would be off by 17× the tolerance or more."""
+    while the surface meets neither end). The one-mode model carries the shift to 1.2 % and, being
+    linear, leaves out the c.g.'s rise, whose moment is tan² ϑ / 2 of the shift's (0.38 % at 5°;
+    measured: 1.25 % at 1°, 1.62 % at 5°, 3.42 % at 12°); the two set the tolerance. m0 at h/2
+    instead of Dodge's h0 would be off by 9.7× the tolerance or more."""
     cfg = dataclasses.replace(BottleRigConfig(), amplitude_deg=0.0, residual_slosh_rad=0.0)
     phi = 5.0
     rec = BottleRig(cfg).record(liq, 0.7, phi, 0)
@@ -180,15 +182,16 @@ def test_static_moment_is_that_of_the_liquid_with_a_level_surface(liq):
              (m, cfg.axis_offset_m - R**2 * math.tan(vt) / (4 * h), zb + h / 2 + R**2 * math.tan(vt) ** 2 / (8 * h))]
     # static: the hand supplies -Σ m g', g' = -g (sin ϑ, cos ϑ) in the tank frame
     exact = sum(mi * G * ((x - gx) * math.cos(vt) - (z - gz) * math.sin(vt)) for mi, x, z in parts)
-    # the one-mode model's c.g. shift differs from the wedge's by the factor 8/(ξ²(ξ²−1)) - 1 = −1.2 %
+    # the one-mode model's c.g. shift differs from the wedge's by the factor 8/(ξ²(ξ²−1)) - 1 = −1.2 %,
+    # and the rise's moment, m g sin ϑ R² tan² ϑ / 8h, is tan² ϑ / 2 of the shift's
     xi = 1.841
     shift = R**2 * abs(math.tan(vt)) / (4 * h)
-    tol = 1.5 * m * G * abs(8 / (xi**2 * (xi**2 - 1)) - 1) * shift + 1e-3 * m * G * shift
+    tol = 1.5 * m * G * (abs(8 / (xi**2 * (xi**2 - 1)) - 1) + math.tan(vt) ** 2 / 2) * shift + 1e-3 * m * G * shift
     M = rec.truth.wrench[:, 2]
     np.testing.assert_allclose(M, exact, rtol=0, atol=tol)
     # what m0 at h/2 (the liquid's c.g. not kept) would have added: m0 g sin ϑ times the c.g. error
     cg_error = sp.rigid_liquid_mass_kg * (sp.rigid_height_m - h / 2) / m
-    assert m * G * abs(math.sin(vt)) * cg_error > 10 * tol
+    assert m * G * abs(math.sin(vt)) * cg_error > 5 * tol
 
 
 def _world_wrench_about_grip(sim, sp, cfg, dt=1e-5):
@@ -259,9 +262,11 @@ def test_wrench_is_newton_euler_of_the_whole_system(liq):
     ddpsi = -0.25 * w2**2 * np.sin(w2 * t + 0.4) - 0.45 * w1**2 * np.cos(3 * w1 * t)
     code = _wrench(np.stack([psi, dpsi, ddpsi, q, dq, ddq])[:, None, :], sp, cfg)[:, 0]
     ref = _world_wrench_about_grip((q_fn, psi_fn), sp, cfg)(t)
-    # central differences at dt = 1e-5 s: truncation ~1e-10, rounding ~1e-16 * r / dt² ~ 1e-7 relative
-    np.testing.assert_allclose(code[:2], ref[:2], rtol=0, atol=1e-5 * np.abs(ref[:2]).max())
-    np.testing.assert_allclose(code[2], ref[2], rtol=0, atol=1e-5 * np.abs(ref[2]).max())
+    # central differences at dt = 1e-5 s: truncation ~1e-10, rounding ~1e-16 * r / dt² ~ 1e-7
+    # relative (measured 5e-8 for F, 2.4-3.1e-7 for M); the parallel-axis terms this checks are
+    # 1.5-1.8 % of M
+    np.testing.assert_allclose(code[:2], ref[:2], rtol=0, atol=2e-6 * np.abs(ref[:2]).max())
+    np.testing.assert_allclose(code[2], ref[2], rtol=0, atol=2e-6 * np.abs(ref[2]).max())
 
 
 def test_config_takes_numpy_pairs():
@@ -506,7 +511,9 @@ def test_liquids_separate_strongly_only_in_some_regions():
         y[liq.name] = features_from_texels(counts)
     d = np.linalg.norm(y[WATER.name] - y[GLYCERINE.name], axis=1)
     # measured: max 0.418 vs median 0.060 (ratio 7.0); 0.64 vs 0.115 (5.6) before session 13's fix of
-    # the rigid part's c.g. and inertia, which shrank the moment that the two fingers share
+    # the rigid part's c.g. and inertia, which shrank the moment that the two fingers share. The
+    # bounds are round numbers below those measurements, not reference values: they say the rig is
+    # not trivial (the liquids differ strongly somewhere, and little over much of the box)
     assert d.max() > 4 * np.median(d)
     assert np.quantile(d, 0.25) < 0.1  # in a quarter of the box the liquids look alike (measured 0.027)
     assert d.max() > 0.3

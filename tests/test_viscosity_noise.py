@@ -22,8 +22,16 @@ import numpy as np
 import pytest
 import torch
 from scipy.linalg import solve_triangular
+from scipy.optimize import brentq
 
-from bayesense.errors import ConfigError, ModelFileError, NonFiniteError, ShapeError
+from bayesense.errors import (
+    ConfigError,
+    ModelFileError,
+    NonFiniteError,
+    NotPSDError,
+    NumericalWarning,
+    ShapeError,
+)
 from bayesense.experiments.viscosity_noise import (
     OFFSET_NUGGET,
     BiasedInformationObjective,
@@ -37,7 +45,7 @@ from bayesense.experiments.viscosity_noise import (
     estimate_whitening,
     offset_nugget,
 )
-from bayesense.gaussian import Gaussian
+from bayesense.gaussian import Gaussian, cholesky
 from bayesense.models import fit_gp
 
 F64 = torch.float64
@@ -472,6 +480,40 @@ def test_discrepancy_field_from_repeated_actions():
     assert bool((g_ref[:50][(pts[:50, 0] > HI[0])][:, 0] == 0).all())
 
 
+def test_scale_field_refuses_what_its_lookups_cannot_read():
+    """The lookups (at, at_float, at_with_grad_np) locate a cell from the node range alone, so the
+    constructor refuses nodes that are not evenly spaced (they would be read wrong: nodes
+    [0.3, 0.4, 1.1] with values [0, 1, 2] would give 3.0 at 0.6 instead of 1 + 2/7), mismatched
+    shapes, and values that are not variances; a model file carrying any of them is malformed."""
+    an = torch.tensor([-25.0, 25.0], dtype=F64)
+    ok = ScaleField(torch.tensor([0.3, 0.7, 1.1], dtype=F64), an, torch.tensor([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]],
+                                                                                dtype=F64))
+    assert float(ok.at(torch.tensor([0.6, 0.0], dtype=F64))) == pytest.approx(0.75, abs=1e-15)  # evenly spaced: read right
+    with pytest.raises(ShapeError, match="evenly spaced"):
+        ScaleField(torch.tensor([0.3, 0.4, 1.1], dtype=F64), an, ok.var)
+    with pytest.raises(ShapeError, match="increasing"):
+        ScaleField(torch.tensor([1.1, 0.7, 0.3], dtype=F64), an, ok.var)
+    with pytest.raises(ShapeError, match="increasing"):
+        ScaleField(torch.tensor([0.3, float("nan"), 1.1], dtype=F64), an, ok.var)
+    with pytest.raises(ShapeError, match=r"values \(nf, na\)"):
+        ScaleField(ok.f_nodes, an, ok.var.T)
+    with pytest.raises(ShapeError, match=">= 2 values"):
+        ScaleField(ok.f_nodes[:1], an, ok.var[:1])
+    with pytest.raises(NonFiniteError):
+        ScaleField(ok.f_nodes, an, torch.full((3, 2), float("inf"), dtype=F64))
+    with pytest.raises(NotPSDError, match=">= 0"):
+        ScaleField(ok.f_nodes, an, ok.var - 0.5)
+    gp = _toy_biased_gp("grasp+discrepancy")
+    meta = dict(gp.meta["grasp_bias"])
+    field = meta["disc_scale"]
+    uneven = list(field["f_nodes"])
+    uneven[1] += 0.01
+    for bad in ({**field, "f_nodes": uneven}, {**field, "var": [[-1.0] * len(r) for r in field["var"]]},
+                {**field, "var": field["var"][:-1]}):
+        with pytest.raises(ModelFileError, match="malformed"):
+            GraspBias.from_meta({**meta, "disc_scale": bad}, gp.output_dim)
+
+
 def test_discrepancy_correlation_share_is_recovered():
     """Offsets drawn from the mixture model itself: per stratum (a liquid) a part that varies over the
     action (SE, the given lengthscale) plus a part shared by every action of that stratum (share
@@ -594,9 +636,10 @@ def test_theta_jitter_in_the_model_file(biased_gp):
             GraspBias.from_meta({**meta, "theta_jitter": bad}, E)
 
 
-def _theta_scale_data(rng, kappa_true, along_d: float, n_act=500, reps=4, E=3):
+def _theta_scale_data(rng, kappa_true, along_d: float, n_act=500, reps=4, E=3, alternate=False):
     """Two left-out liquids; at each action a persistent offset (shared by the sessions of that
-    liquid) of covariance kappa_true Σ_d + along_d d dᵀ/|d|², plus white noise of covariance S0."""
+    liquid) of covariance kappa_true Σ_d + along_d d dᵀ/|d|², plus white noise of covariance S0.
+    ``alternate``: the offset's sign alternates over the sessions (anti-correlated residuals)."""
     Sd = np.array([[2.4, 0.5, 0.0], [0.5, 0.3, -0.1], [0.0, -0.1, 0.3]])  # mean diagonal 1
     acts = np.column_stack([rng.uniform(LO[0], HI[0], n_act), rng.uniform(LO[1], HI[1], n_act)])
     R, D, A, G, L = [], [], [], [], []
@@ -607,7 +650,7 @@ def _theta_scale_data(rng, kappa_true, along_d: float, n_act=500, reps=4, E=3):
             C = kappa_true * Sd + along_d * np.outer(u, u)
             b = np.linalg.cholesky(C) @ rng.standard_normal(E)
             for s in range(reps):
-                R.append(b)  # the white noise (covariance S0) is added below
+                R.append(-b if alternate and s % 2 else b)  # the white noise (covariance S0) is added below
                 D.append(d[k])
                 A.append(acts[k])
                 G.append(100 * liquid + s)
@@ -652,6 +695,19 @@ def test_discrepancy_theta_scale_is_the_projected_moment(kappa_true, along_d):
         assert np.mean(expected) > kappa_true + 0.5  # the θ direction carries more than Σ_d says
 
 
+def test_discrepancy_theta_scale_is_zero_when_sessions_disagree():
+    """Pairs from different sessions whose residuals anti-correlate (the offset's sign alternating
+    over 4 sessions: 4 of each action's 6 pairs negative) measure a negative moment along θ; the
+    scale is a variance ratio, so it is clipped to 0, and the raw moment is reported."""
+    from bayesense.experiments.viscosity_noise import estimate_discrepancy_theta_scale
+
+    R, D, A, G, L, S0, lat, Sd, field = _theta_scale_data(np.random.default_rng(7), 1.0, 0.0, alternate=True)
+    k, info = estimate_discrepancy_theta_scale(R, D, A, G, L, S0, lat, Sd, field)
+    # expected measured/implied: (2 - 4) / 6 = -1/3 of kappa_true; s.e. 0.025 (8 seeds), 5 s.e.
+    assert info["measured"] / info["implied"] == pytest.approx(-1 / 3, abs=0.12)
+    assert k == 0.0 and info["kappa"] == 0.0
+
+
 def test_discrepancy_theta_scale_bad_input():
     from bayesense.errors import InsufficientDataError
     from bayesense.experiments.viscosity_noise import estimate_discrepancy_theta_scale
@@ -686,9 +742,9 @@ def test_objective_value_and_grad_equal_autograd(kind, history):
     v, g = obj.value_and_grad(x)
     torch.testing.assert_close(v, v_ref.detach(), rtol=1e-12, atol=1e-15)
     # per action dim, relative to the largest derivative along it (rounding of one closed form
-    # evaluated in two orders; measured ~1e-9 on the shipped model, ~1e-12 here)
+    # evaluated in two orders; measured ~1e-9 on the shipped model, 1.4e-11 to 1.1e-10 here)
     scale = g_ref.abs().amax(0)
-    assert float(((g - g_ref).abs() / scale).max()) <= 1e-8
+    assert float(((g - g_ref).abs() / scale).max()) <= 1e-9
     if history:
         # a second pairs' table: the objective's closed form relies on the symmetry
         # C_pair[(p, q), (i, j)] = C_pair[(q, p), (j, i)] alone, so perturb the table by a random
@@ -704,13 +760,14 @@ def test_objective_value_and_grad_equal_autograd(kind, history):
         (g_ref,) = torch.autograd.grad(v_ref.sum(), u)
         v, g = obj.value_and_grad(x)
         torch.testing.assert_close(v, v_ref.detach(), rtol=1e-12, atol=1e-15)
-        assert float(((g - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-8
+        assert float(((g - g_ref).abs() / g_ref.abs().amax(0)).max()) <= 1e-9
 
 
 
 def test_objective_value_and_grad_refuses_bad_actions_and_takes_the_jittered_factor(biased_gp, monkeypatch):
     """value_and_grad checks its input as __call__ does; where numpy finds S not positive definite
-    it takes __call__'s jittered Cholesky factor instead, with the same values."""
+    it takes __call__'s jittered Cholesky factor instead, with __call__'s values and autograd's
+    gradient."""
     rb = _history(biased_gp, HISTORY[:3])
     obj = rb.objective()
     with pytest.raises(ShapeError):
@@ -729,13 +786,63 @@ def test_objective_value_and_grad_refuses_bad_actions_and_takes_the_jittered_fac
     assert v0.shape == (0,) and g0.shape == (0, 2)
     torch.testing.assert_close(obj(torch.zeros(3, 0, 2, dtype=F64)), torch.zeros(3, 0, dtype=F64))
 
-    def not_pd(a):
-        raise np.linalg.LinAlgError("not positive definite")
+    # the fallback, on an S that numpy truly refuses. Capture S = S(x0) and C = C(x0) from the
+    # numpy path, then subtract mu v v^T from the objective's constant part (so from S at every
+    # action), v orthogonal to S^-1 C and mu such that S - mu v v^T has the smallest eigenvalue
+    # -3e-5 of S's mean diagonal: numpy's Cholesky fails and the jittered factor takes 1e-4 x mean
+    # diag (1e-5 leaves it indefinite). By Sherman-Morrison (S - mu v v^T)^-1 C = S^-1 C for any
+    # mu, so at x0 the MI is the unchanged objective's up to the jitter's effect.
+    x0 = x[:1]
+    real_chol, real_solve, seen = np.linalg.cholesky, np.linalg.solve, {}
+    monkeypatch.setattr(np.linalg, "cholesky", lambda a: seen.setdefault("S", a.copy()) is not None and real_chol(a))
+    monkeypatch.setattr(np.linalg, "solve", lambda a, b: seen.setdefault("C", b[..., 0].copy()) is not None
+                        and real_solve(a, b))
+    obj.value_and_grad(x0)
+    monkeypatch.undo()
+    S, C = seen["S"][0], seen["C"][0]
+    dm = float(np.mean(np.diag(S)))
+    w = np.linalg.solve(S, C)
+    v_dir = np.random.default_rng(3).standard_normal(S.shape[0])
+    v_dir -= (v_dir @ w) / (w @ w) * w
+    v_dir /= np.linalg.norm(v_dir)
+    vv = np.outer(v_dir, v_dir)
+    mu_star = 1.0 / float(v_dir @ np.linalg.solve(S, v_dir))  # S - mu* v v^T is singular
+    mu = brentq(lambda m: float(np.linalg.eigvalsh(S - m * vv)[0]) + 3e-5 * dm, mu_star, 10 * mu_star,
+                xtol=1e-14 * mu_star)
 
-    monkeypatch.setattr(np.linalg, "cholesky", not_pd)
-    v2, g2 = obj.value_and_grad(x)
-    torch.testing.assert_close(v2, v, rtol=1e-12, atol=1e-15)
-    torch.testing.assert_close(g2, g, rtol=1e-10, atol=1e-13)
+    def with_adjust(o, adjust):  # the objective with another constant part of S
+        o = copy.copy(o)
+        o.adjust = adjust
+        o._np = obj._np[:4] + (adjust.numpy(),) + obj._np[5:]
+        return o
+
+    bad = with_adjust(obj, obj.adjust - mu * torch.from_numpy(vv))
+    with pytest.raises(np.linalg.LinAlgError):
+        np.linalg.cholesky(S - mu * vv)
+    with pytest.warns(NumericalWarning, match="jitter 1.0e-04"):
+        cholesky(torch.from_numpy(S - mu * vv), name="S")
+    v2, g2 = bad.value_and_grad(x0)
+    # the value: __call__'s on the same S (the same jittered factor; measured <= 1.5e-11 relative)
+    # and the unchanged objective's but for the jitter (measured <= 7.8e-5)
+    torch.testing.assert_close(v2, bad(x0), rtol=1e-9, atol=0.0)
+    torch.testing.assert_close(v2, v[:1], rtol=5e-4, atol=0.0)
+    # the gradient: that of S - mu v v^T + j I with the jitter j held fixed (autograd through the
+    # fallback would also differentiate j = 1e-4 mean diag S(x); the unchanged objective is no
+    # reference, as the jitter scales w's component along the near-null direction by -3/7). Given
+    # explicitly, that matrix is positive definite, so numpy's path and autograd through __call__
+    # (no jitter) both take it. The fallback equals the former to rounding (measured <= 2.3e-12 of
+    # the largest entry); the closed form and autograd differ by S's rounding floor (~3e-10 of the
+    # signal variance, the BQ_u note in PartialMoments) over the smallest eigenvalue,
+    # 7e-5 of the mean diagonal (measured <= 2.4e-8)
+    j_abs = 1e-4 * float(np.mean(np.abs(np.diag(S - mu * vv))))
+    fixed = with_adjust(bad, bad.adjust + j_abs * torch.eye(S.shape[0], dtype=F64))
+    v3, g3 = fixed.value_and_grad(x0)
+    u = x0.clone().requires_grad_(True)
+    (g_fix,) = torch.autograd.grad(fixed(u).sum(), u)
+    scale = float(g_fix.abs().max())
+    torch.testing.assert_close(v3, v2, rtol=1e-12, atol=0.0)
+    torch.testing.assert_close(g2, g3, rtol=0.0, atol=1e-10 * scale)
+    torch.testing.assert_close(g3, g_fix, rtol=0.0, atol=2e-7 * scale)
 
 
 def test_objective_value_and_grad_where_the_discrepancy_field_is_zero():

@@ -241,6 +241,17 @@ class ScaleField:
             raise ShapeError(f"a scale field needs 1-D node vectors of >= 2 values each and values (nf, na); got "
                              f"nodes {tuple(self.f_nodes.shape)} and {tuple(self.a_nodes.shape)}, values "
                              f"{tuple(self.var.shape)}")
+        for name, n in (("frequency", self.f_nodes), ("angle", self.a_nodes)):
+            # the lookups locate a cell from the node range alone, so the nodes must be evenly spaced
+            d = torch.diff(n)
+            if not (bool(torch.isfinite(n).all()) and bool((d > 0).all())
+                    and float((d - d.mean()).abs().max()) <= 1e-9 * float(d.mean())):
+                raise ShapeError(f"a scale field's {name} nodes must be finite, increasing and evenly spaced; got "
+                                 f"{n.tolist()}")
+        if not bool(torch.isfinite(self.var).all()):
+            raise NonFiniteError("a scale field's values (variances) must be finite; got NaN or inf")
+        if not bool((self.var >= 0).all()):
+            raise NotPSDError(f"a scale field's values are variances and must be >= 0; got minimum {float(self.var.min())}")
         nf, na = self.f_nodes.numel(), self.a_nodes.numel()
         lo = torch.stack([self.f_nodes[0], self.a_nodes[0]])
         hi = torch.stack([self.f_nodes[-1], self.a_nodes[-1]])
@@ -315,17 +326,10 @@ class ScaleField:
 
     @classmethod
     def from_meta(cls, d: dict) -> ScaleField:
-        f = cls(torch.tensor(d["f_nodes"], dtype=F64), torch.tensor(d["a_nodes"], dtype=F64),
-                torch.tensor(d["var"], dtype=F64))
-        def uniform(n):
-            d = torch.diff(n)
-            return bool((d > 0).all()) and float((d - d.mean()).abs().max()) <= 1e-9 * float(d.mean())
-
-        if not (f.f_nodes.ndim == 1 and f.a_nodes.ndim == 1 and f.f_nodes.numel() >= 2 and f.a_nodes.numel() >= 2
-                and f.var.shape == (f.f_nodes.numel(), f.a_nodes.numel()) and bool((f.var >= 0).all())
-                and uniform(f.f_nodes) and uniform(f.a_nodes)):
-            raise ValueError("scale field shapes or values (nodes must be evenly spaced and increasing)")
-        return f
+        # the constructor checks the shapes, the nodes' spacing and the values (ShapeError /
+        # NonFiniteError / NotPSDError, all ValueErrors, which the model loader reports as a malformed file)
+        return cls(torch.tensor(d["f_nodes"], dtype=F64), torch.tensor(d["a_nodes"], dtype=F64),
+                   torch.tensor(d["var"], dtype=F64))
 
 
 @dataclass(frozen=True)
