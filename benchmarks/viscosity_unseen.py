@@ -26,6 +26,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from bayesense.errors import BayesenseError
 from bayesense.experiments import viscosity as V
 from bayesense.sim.bottle import TRAINING_LIQUIDS
 
@@ -41,20 +42,32 @@ def line_density(viscosity_cst: float) -> float:
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--model", default=None)
-    ap.add_argument("--strategies", default="active,random,frequency")
-    ap.add_argument("--seeds", default="9001,9002")
+    ap.add_argument("--model", default=None, help="sensor model folder or file (default: the shipped model)")
+    ap.add_argument("--strategies", default="active,random,frequency",
+                    help="comma-separated strategies: active, random, grid, frequency")
+    ap.add_argument("--seeds", default="9001,9002",
+                    help="comma-separated seed sets; each (viscosity, seed) run uses seed * 7 + int(viscosity)")
     ap.add_argument("--viscosities", default=",".join(str(v) for v in VISCOSITIES),
                     help="comma-separated viscosities (cSt) to run")
-    ap.add_argument("--steps", type=int, default=20)
-    ap.add_argument("--out", default="out/viscosity_unseen.json")
+    ap.add_argument("--steps", type=int, default=20, help="steps per run (>= 1)")
+    ap.add_argument("--out", default="out/viscosity_unseen.json", help="JSON file to write")
     ap.add_argument("--density", choices=("mix", "line"), default="mix",
                     help="mix: glycerol-water densities (the default bottles); line: the training liquids' line")
     a = ap.parse_args()
-    torch.set_num_threads(1)
-    gp = V.load_sensor_model(a.model)
+    try:
+        run(a)
+    except (BayesenseError, ValueError) as exc:  # bad options: one line, as the command line's
+        raise SystemExit(f"error: {exc}") from None
+
+
+def run(a) -> None:
     seeds = [int(s) for s in a.seeds.split(",")]
     viscosities = [float(v) for v in a.viscosities.split(",")]
+    for strat in a.strategies.split(","):  # every option checked before the first run
+        for c in viscosities:
+            V.check_run_options(c, strat, a.steps)
+    torch.set_num_threads(1)
+    gp = V.load_sensor_model(a.model)
     result = {}
     for strat in a.strategies.split(","):
         rows = []

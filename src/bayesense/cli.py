@@ -13,6 +13,7 @@ from pathlib import Path
 
 import typer
 from rich.console import Console
+from rich.markup import escape
 from rich.table import Table
 
 from .errors import BayesenseError, ConfigError
@@ -24,8 +25,12 @@ app = typer.Typer(
     help="bayesense: estimate what a robot cannot measure directly, with learned probabilistic "
     "models, Bayesian filters and information-seeking actions.",
 )
-viscosity_app = typer.Typer(no_args_is_help=True, help="Active viscosity estimation (paper 000): shaking a bottle, tactile sensing.")
-softrobot_app = typer.Typer(no_args_is_help=True, help="Soft-robot state estimation (paper 001): PneuNet actuator with a hysteretic eGaIn sensor.")
+viscosity_app = typer.Typer(no_args_is_help=True, help=(
+    "Active viscosity estimation (after \"Active Estimation of Object Dynamics Parameters with Tactile "
+    "Sensors\"): shaking a bottle, tactile sensing."))
+softrobot_app = typer.Typer(no_args_is_help=True, help=(
+    "Soft-robot state estimation (after \"Probabilistic Modeling and Bayesian Filtering for Improved State "
+    "Estimation for Soft Robots\"): PneuNet actuator with a hysteretic eGaIn sensor."))
 
 
 def _print_version(value: bool) -> None:
@@ -41,7 +46,7 @@ def _print_version(value: bool) -> None:
 
 
 @app.callback()
-def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version,
+def _root(version: bool = typer.Option(False, "--version", is_eager=True, callback=_print_version, metavar="",
                                        help="Print the bayesense, torch and Python versions and exit.")) -> None:
     pass
 
@@ -228,7 +233,7 @@ def viscosity_estimate(
     title = "logged estimation" if observations is not None else f"{strategy} estimation"
     table = Table(title=title + (f", true viscosity {viscosity:g} cSt" if viscosity else ""))
     for c in ("step", "f [Hz]", "φ [deg]", "log10 cSt", "± sd", "cSt", "select ms"):
-        table.add_column(c, justify="right")
+        table.add_column(escape(c), justify="right")  # a header is markup: "[deg]" would vanish
 
     done = []
 
@@ -236,7 +241,7 @@ def viscosity_estimate(
         done.append(rec)
         console.print(f"step {rec.step:2d}  f={rec.frequency_hz:.3f} Hz  φ={rec.angle_deg:+6.2f}°  "
                       f"belief {rec.mean:.3f} ± {rec.variance ** 0.5:.3f} log10 cSt "
-                      f"(≈{_cst(rec.mean)} cSt)  select {rec.select_ms:.1f} ms")
+                      f"(≈{_cst(rec.mean)} cSt)  select {rec.select_ms:.1f} ms", soft_wrap=True)  # one line per step, piped too
 
     try:
         if observations is not None:
@@ -321,8 +326,6 @@ def _register_optional():
 
 def _one_line(exc: BaseException) -> str:
     """The message as one line of literal text (rich markup such as ``[x]`` in a path is escaped)."""
-    from rich.markup import escape
-
     return escape(" ".join(str(exc).split()))
 
 

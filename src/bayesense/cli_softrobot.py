@@ -59,8 +59,8 @@ def _load(model: Path | None):
     return models, str(d)
 
 
-DATA_HELP_TRAIN = ("Train from your own log (CSV or Parquet), one row per sample at --rate: nominal pressure [kPa], "
-                   "angle label [deg] and sensor voltage [V] (columns --pressure-col, --angle-col, --sensor-col; an "
+DATA_HELP_TRAIN = ("Train from your own log (CSV or Parquet), one row per sample at --rate: nominal pressure \\[kPa], "
+                   "angle label \\[deg] and sensor voltage \\[V] (columns --pressure-col, --angle-col, --sensor-col; an "
                    "optional --time-col is checked against the rate). The first rows train, the last "
                    "--valid-fraction validate. Default: the simulated rig's 28,000-sample record.")
 RATE_HELP = "Sample rate of the log in Hz (with --data). Default: 25, the rig's rate."
@@ -179,7 +179,7 @@ def softrobot_filter(
                                      "offset while the estimators are told the nominal pressure. Default: 0 for a "
                                      "CSV; each test signal's own offset (test3: +5 kPa) otherwise."),
     data: Path = typer.Option(None, "--data", help="Estimate the angle on your own log (CSV or Parquet) from its "
-                              "pressure [kPa] and sensor [V] columns alone, no simulator; an angle column, if "
+                              "pressure \\[kPa] and sensor \\[V] columns alone, no simulator; an angle column, if "
                               "present, is used only to score the estimates. Not with --pressure-csv."),
     rate: float = typer.Option(None, "--rate", help=RATE_HELP + " Must equal the models' training rate."),
     pressure_col: str = typer.Option(None, "--pressure-col", help=COL_HELPS["pressure"]),
@@ -276,7 +276,7 @@ def _filter_log(data: Path, rate_cols, angle_col, methods, model, json_out, csv_
     table = Table(title=escape(f"angle estimates on {data} ({len(rec)} rows, {rec.rate_hz:g} Hz; models: {where})")
                   + ("" if scored else " — no angle column: estimates only"))
     for c in ("method", "nRMSE %", "coverage 95%", "step ms (median)", "final estimate [deg]"):
-        table.add_column(c, justify="right")
+        table.add_column(escape(c), justify="right")  # a header is markup: "[deg]" would vanish
     for m, r in payload["methods"].items():
         e = res.estimates[m]
         final = f"{e.mean[-1]:.2f}" + ("" if e.var is None else f" ± {max(float(e.var[-1]), 0.0) ** 0.5:.2f}")
@@ -306,7 +306,7 @@ def softrobot_benchmark(
     seed: int = seed_option(extra=" Seeds used: SEED, SEED+1, ..."),
     report: Path = typer.Option(None, "--report", help="Also write an HTML report (index.html + figures) to this folder."),
 ):
-    """Table I of paper 001: nRMSE of the six estimators on the three tests, latency, coverage, figures."""
+    """The soft-robot paper's Table I: nRMSE of the six estimators on the three tests, latency, coverage, figures."""
     from .experiments import softrobot as S
     from .outputs import check_report_output, check_results_output
     from .progress import progress_bar

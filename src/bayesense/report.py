@@ -223,6 +223,9 @@ def _belief_trace(run, path: Path) -> None:
     ax.plot(st, m, "o-", color="tab:red", label="posterior mean")
     if run.true_log10_cst is not None:
         ax.axhline(run.true_log10_cst, color="k", ls="--", label="true")
+    from matplotlib.ticker import MaxNLocator
+
+    ax.xaxis.set_major_locator(MaxNLocator(integer=True))  # steps are whole numbers
     ax.set_xlabel("step")
     ax.set_ylabel("log10 viscosity [log10 cSt]")
     ax.legend()

@@ -557,7 +557,7 @@ def viscosity_training_columns(data, *, raw: bool = False, frame_times=None) -> 
                  "frequency_hz": rep(data.actions[:, 0]), "angle_deg": rep(data.actions[:, 1])})
     if frame_times is not None:
         cols["time_s"] = np.tile(np.asarray(frame_times, dtype=np.float64), N)
-    flat = x.reshape(N * T, K)
+    flat = x.reshape(N * T, K) + 0.0  # + 0.0 turns the simulator's -0.0 counts into 0.0 (written "0.0")
     cols.update({f"texel{k}": flat[:, k] for k in range(K)})
     return cols
 
