@@ -26,7 +26,8 @@ def gp():
 
 
 def _y(seed=0):
-    return np.random.default_rng(seed).uniform(0.0, 0.2, 11)
+    y = np.random.default_rng(seed).uniform(0.0, 0.2, 11)
+    return y / y.sum()  # band powers: they sum to 1
 
 
 @pytest.mark.parametrize("strategy", ["active", "random", "grid", "frequency"])

@@ -55,6 +55,36 @@ def test_liquid_keeps_valid_values_and_checks_the_fill(rig):
         rig.record(B.Liquid("light", 10.0, 100.0), 0.5, 0.0, 0)
 
 
+def test_density_range_bounds_the_fill_both_ways(rig):
+    """Above the range the 160 g would fill less than 0.2 R = 9 mm (the one-mode linear slosh model's
+    shallowest fill, MIN_FILL_RADIUS_RATIO): refused by every entry point that shakes, with the range."""
+    import warnings
+
+    from bayesense.experiments import viscosity as V
+
+    lo, hi = B.density_range_kg_m3()
+    assert lo == pytest.approx(0.160 / (math.pi * 0.045**2 * 0.12), rel=1e-12)  # fills the 120 mm bottle
+    assert hi == pytest.approx(0.160 / (math.pi * 0.045**2 * 0.2 * 0.045), rel=1e-12)  # fills 0.2 R = 9 mm
+    assert B.fill_height_m(hi) == pytest.approx(B.MIN_FILL_RADIUS_RATIO * 0.045, rel=1e-12)
+    assert 2794 < hi < 2795
+    assert V.check_liquid(300.0, 2794.0).density_kg_m3 == 2794.0  # just inside
+    assert B.slosh_parameters(B.Liquid("dense", 300.0, 2794.0)).fill_height_m > 0.009
+    for rho in (2800.0, 1e6, 1e8):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # refused before any arithmetic could overflow
+            with pytest.raises(OutOfDomainError, match=r"shallower than 0.2 × radius = 9 mm.*\(209.6, 2794\] kg/m³"):
+                V.check_liquid(300.0, rho)
+            with pytest.raises(OutOfDomainError, match="shallowest fill"):
+                rig.record(B.Liquid("heavy", 300.0, rho), 0.5, 0.0, 0)
+            with pytest.raises(OutOfDomainError, match="shallowest fill"):
+                B.slosh_parameters(B.Liquid("heavy", 300.0, rho))
+    with pytest.raises(OutOfDomainError, match=r"the contents must fit \(density in \(209.6, 2794\]"):
+        V.check_liquid(300.0, 100.0)
+    # every built-in liquid (and the glycerol-water line) lies well inside
+    for liq in B.ALL_LIQUIDS:
+        assert lo < liq.density_kg_m3 < hi / 2
+
+
 # ------------------------------------------------------------------------------------------------
 # findings 12 (rng), 15 (config), 16 (record / record_batch arguments)
 # ------------------------------------------------------------------------------------------------

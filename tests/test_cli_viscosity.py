@@ -317,7 +317,8 @@ def test_estimate_from_observations(capsys, model_dir, tmp_path):
 
     rng = np.random.default_rng(0)
     cols = {"frequency_hz": np.array([0.5, 0.9, 0.4]), "angle_deg": np.array([0.0, 10.0, -20.0])}
-    cols.update({f"y{k}": rng.uniform(0.0, 0.2, 3) for k in range(11)})
+    y = np.column_stack([rng.uniform(0.0, 0.2, 3) for _ in range(11)])
+    cols.update({f"y{k}": y[:, k] / y.sum(1) for k in range(11)})  # band powers: each row sums to 1
     path = write_csv(tmp_path / "obs.csv", cols)
     out = tmp_path / "obs.json"
     rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(path), "--model", str(model_dir),
@@ -337,8 +338,8 @@ def test_estimate_from_observations(capsys, model_dir, tmp_path):
         rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(bad), "--model", str(model_dir))
         assert_one_error_line(rc, err, str(bad), "row 1", "y1", "band powers")
     # a logged action outside the box: the value as given (not rounded to the edge) and its row
-    bad.write_text("frequency_hz,angle_deg," + ",".join(f"y{k}" for k in range(11)) + "\n0.5,0" + ",0.05" * 11
-                   + "\n0.5,-25.0001" + ",0.05" * 11 + "\n")
+    bad.write_text("frequency_hz,angle_deg," + ",".join(f"y{k}" for k in range(11)) + "\n0.5,0" + ",0.0909" * 11
+                   + "\n0.5,-25.0001" + ",0.0909" * 11 + "\n")
     rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(bad), "--model", str(model_dir))
     assert_one_error_line(rc, err, str(bad), "(row 2)", "-25.0001", "outside the trained box")
 
@@ -606,3 +607,221 @@ def test_version_flag_and_python_m(capsys):
     r = subprocess.run([sys.executable, "-m", "bayesense", "viscosity", "estimate", "--viscosity", "-1"],
                        capture_output=True, text=True, timeout=120)
     assert r.returncode == 2 and r.stderr.count("\n") == 1 and "error:" in r.stderr and "Traceback" not in r.stderr
+
+
+# ------------------------------------------------------------------------------------------------
+# review (session 19): inputs refused with a clear one-line error instead of accepted or misreported
+# ------------------------------------------------------------------------------------------------
+def _band_rows(n, rng):
+    """``n`` rows of normalized band powers (each row sums to 1, as features_from_texels gives them)."""
+    y = rng.uniform(0.01, 0.2, (n, 11))
+    return y / y.sum(1, keepdims=True)
+
+
+def _write_features(path, y, theta=None, actions=None, rng=None):
+    """A feature-form file: log10_cst (if given), frequency_hz, angle_deg, y0..y10."""
+    from bayesense.tables import write_csv
+
+    rng = rng or np.random.default_rng(0)
+    n = y.shape[0]
+    a = actions if actions is not None else np.column_stack([rng.uniform(0.3, 1.1, n), rng.uniform(-25, 25, n)])
+    cols = {} if theta is None else {"log10_cst": np.asarray(theta, dtype=float)}
+    cols.update({"frequency_hz": a[:, 0], "angle_deg": a[:, 1], **{f"y{k}": y[:, k] for k in range(11)}})
+    return write_csv(path, cols)
+
+
+def _soft_folder(tmp_path):
+    d = tmp_path / "soft"
+    d.mkdir()
+    (d / "models.json").write_text(json.dumps({"format": "bayesense-softrobot-models", "experiment": "softrobot"}))
+    return d
+
+
+def test_a_soft_robot_model_folder_is_named_as_such(capsys, tmp_path):
+    """A: --model at a soft-robot folder (or its models.json) says so, instead of 'no model … train one
+    there' (which wrote a viscosity model into it) or 'header too large'."""
+    soft = _soft_folder(tmp_path)
+    folders = [soft] + ([V.packaged_model_path().parent.parent / "softrobot"]
+                        if (V.packaged_model_path().parent.parent / "softrobot" / "models.json").exists() else [])
+    for d in folders:
+        for m in (d, d / "models.json"):
+            rc, out, err = run(capsys, "viscosity", "estimate", "--viscosity", "300", "--model", str(m))
+            assert_one_error_line(rc, err, "this is a soft-robot model folder (models.json); expected a viscosity model")
+            assert "train one" not in err and "step" not in out
+    with pytest.raises(V.ModelFileError, match="soft-robot model folder"):
+        V.load_sensor_model(soft)
+
+
+def test_train_out_refuses_a_soft_robot_folder_and_the_reverse(capsys, tmp_path, monkeypatch):
+    """A: `viscosity train --out` into a soft-robot folder, and `softrobot train --out` into a viscosity
+    model folder, are refused before any work; nothing is written."""
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)  # refused before collecting data
+    soft = _soft_folder(tmp_path)
+    for out in (soft, soft / "model.safetensors"):
+        rc, _, err = run(capsys, "viscosity", "train", "--points", "30", "--out", str(out))
+        assert_one_error_line(rc, err, "soft-robot model folder (models.json)", "give another path")
+        assert sorted(p.name for p in soft.iterdir()) == ["models.json"]
+    from bayesense.errors import OutputPathError
+
+    with pytest.raises(OutputPathError, match="soft-robot model folder"):
+        V.save_sensor_model(viscosity_gp(), soft)
+    visc = tmp_path / "visc"
+    V.save_sensor_model(viscosity_gp(), visc)
+    before = (visc / "model.safetensors").read_bytes()
+    rc, _, err = run(capsys, "softrobot", "train", "--quick", "--out", str(visc))
+    assert_one_error_line(rc, err, "holds a viscosity sensor model (model.safetensors)")
+    assert sorted(p.name for p in visc.iterdir()) == ["model.safetensors"]
+    assert (visc / "model.safetensors").read_bytes() == before
+
+
+@pytest.mark.parametrize("rho", ["1e8", "1e7", "1e6", "2800"])
+def test_estimate_refuses_a_density_too_high_for_the_slosh_model(capsys, model_dir, rho):
+    """B: the fill must be at least 0.2 R deep (≈ 2794 kg/m³ for 160 g here); above it one line, no
+    numpy warnings, before any shaking."""
+    rc, out, err = run(capsys, "viscosity", "estimate", "--viscosity", "300", "--density", rho, "--steps", "2",
+                       "--model", str(model_dir))
+    assert_one_error_line(rc, err, "shallower than 0.2 × radius = 9 mm", "density in (209.6, 2794] kg/m³")
+    assert "RuntimeWarning" not in err and "step" not in out
+
+
+def test_estimate_observations_rows_must_sum_to_1(capsys, model_dir, tmp_path):
+    """C: rows of y0..y10 that are each in [0, 1] but do not sum to 1 are refused, naming the row; values
+    written with 4 decimals (sum off by < 1e-3) are accepted."""
+    rng = np.random.default_rng(1)
+    y = _band_rows(5, rng)
+    ok = _write_features(tmp_path / "ok4.csv", np.round(y, 4))
+    rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(ok), "--model", str(model_dir))
+    assert rc == 0, err
+    bad = _write_features(tmp_path / "o_sum.csv", np.full((5, 11), 0.5))
+    rc, out, err = run(capsys, "viscosity", "estimate", "--observations", str(bad), "--model", str(model_dir))
+    assert_one_error_line(rc, err, "row 1 (line 2) columns y0..y10 sum to 5.5", "each row sums to 1")
+    assert "step" not in out
+    y3 = y.copy()
+    y3[2] *= 1.01  # only row 3 off, by 1 %
+    rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(_write_features(tmp_path / "o3.csv", y3)),
+                     "--model", str(model_dir))
+    assert_one_error_line(rc, err, "row 3 (line 4) columns y0..y10 sum to 1.01")
+
+
+def test_train_data_rows_must_sum_to_1(capsys, tmp_path, monkeypatch):
+    """C: the training reader shares the rule (its all-zero rows stay allowed)."""
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)
+    rng = np.random.default_rng(2)
+    y = _band_rows(30, rng)
+    y[7] *= 2
+    f = _write_features(tmp_path / "d.csv", y, theta=np.repeat([0.0, 2.0, 3.0], 10), rng=rng)
+    rc, _, err = run(capsys, "viscosity", "train", "--data", str(f), "--out", str(tmp_path / "m"))
+    assert_one_error_line(rc, err, "row 8 (line 9) columns y0..y10 sum to 2")
+    assert not (tmp_path / "m").exists()
+
+
+@pytest.mark.parametrize(("defect", "needle"), [
+    ("consttheta", "needs recordings of at least 2 distinct viscosities (log10_cst), got 1"),
+    ("allsame", "needs recordings of at least 2 distinct viscosities (log10_cst), got 1"),
+    ("constaction", "needs at least 2 distinct actions (frequency_hz, angle_deg), got 1"),
+    ("consty", "the features do not vary over the rows"),
+])
+def test_train_refuses_data_that_cannot_identify_viscosity(capsys, tmp_path, monkeypatch, defect, needle):
+    """D: refused before fitting, in the library's training entry, and an existing model in --out is
+    left as it was (d_allsame used to overwrite it)."""
+    from bayesense.errors import InsufficientDataError
+
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)
+    rng = np.random.default_rng(3)
+    n = 30
+    theta, y = np.repeat([0.0, 2.0, 3.0], 10), _band_rows(n, rng)
+    acts = np.column_stack([rng.uniform(0.3, 1.1, n), rng.uniform(-25, 25, n)])
+    if defect in ("consttheta", "allsame"):
+        theta = np.ones(n)
+    if defect in ("allsame", "constaction"):
+        acts = np.tile([0.5, 0.0], (n, 1))
+    if defect == "consty":
+        y = np.tile(y[:1], (n, 1))
+    f = _write_features(tmp_path / f"d_{defect}.csv", y, theta=theta, actions=acts)
+    out = tmp_path / "m"
+    V.save_sensor_model(viscosity_gp(), out)
+    before = (out / "model.safetensors").read_bytes()
+    rc, _, err = run(capsys, "viscosity", "train", "--data", str(f), "--out", str(out))
+    assert_one_error_line(rc, err, needle)
+    assert "signal_var" not in err
+    assert (out / "model.safetensors").read_bytes() == before
+    with pytest.raises(InsufficientDataError, match=needle.split(" (")[0]):
+        REAL_TRAIN(data=f)
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--data", "D", "--points", "500"], "--points is the number of recordings to collect on the simulated rig"),
+    (["--data", "D", "--points", "5070"], "it does not apply to --data"),  # given, even at the default value
+    (["--points", "30", "--rate", "30"], "--rate describes a --data file"),
+    (["--form", "raw"], "--form describes a --data file"),
+    (["--points", "30", "--form", "raw", "--theta-col", "th"], "--theta-col, --form describe a --data file"),
+    (["--data", "D", "--rate", "30"], "a frame rate (--rate) applies to the raw form only"),
+])
+def test_train_refuses_options_that_do_not_apply(capsys, tmp_path, monkeypatch, args, needle):
+    """E: an option that does not apply is refused (one line naming it), not silently ignored."""
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)  # the file's form is known once it is read
+    f = _write_features(tmp_path / "d.csv", _band_rows(30, np.random.default_rng(4)), theta=np.repeat([0.0, 2.0, 3.0], 10))
+    args = [str(f) if a == "D" else a for a in args]
+    rc, _, err = run(capsys, "viscosity", "train", *args, "--out", str(tmp_path / "m"))
+    assert_one_error_line(rc, err, needle)
+    assert not (tmp_path / "m").exists()
+
+
+def test_estimate_refuses_rate_with_feature_observations(capsys, model_dir, tmp_path):
+    """E: --rate is the frame rate of raw --observations; with a feature-form file it is refused."""
+    f = _write_features(tmp_path / "o.csv", _band_rows(3, np.random.default_rng(5)))
+    rc, out, err = run(capsys, "viscosity", "estimate", "--observations", str(f), "--rate", "30",
+                       "--model", str(model_dir))
+    assert_one_error_line(rc, err, "is in the feature form", "--rate")
+    assert "step" not in out
+
+
+def test_points_must_be_a_multiple_of_3_and_the_help_says_so(capsys, tmp_path, monkeypatch):
+    """F: --points 1000 is refused up front in --points wording, by train and export-data; both helps
+    state the rule."""
+    monkeypatch.setattr(V, "train_sensor_model", REAL_TRAIN)
+    for cmd in (["train", "--out", str(tmp_path / "m")], ["export-data", "--out", str(tmp_path / "t.csv")]):
+        rc, _, err = run(capsys, "viscosity", *cmd, "--points", "1000")
+        assert_one_error_line(rc, err, "--points", "must be a multiple of the 3 training liquids", "999 or 1002")
+        assert "number of liquids" not in err
+        rc, out, _ = run(capsys, "viscosity", cmd[0], "--help")
+        assert rc == 0 and "multiple of 3" in " ".join(out.replace("│", " ").split())
+    assert not (tmp_path / "m").exists() and not (tmp_path / "t.csv").exists()
+    with pytest.raises(V.ConfigError, match="n_points.*multiple of the 3 training liquids"):
+        V.check_points(1000)
+    assert V.check_points(999) == 999
+
+
+def test_messages_print_plain_numbers_and_articles(capsys, model_dir, tmp_path):
+    """G: a feature value prints as a number, not a numpy repr; "an index.html"."""
+    y = _band_rows(3, np.random.default_rng(6))
+    y[1, 2] = -0.5
+    rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(_write_features(tmp_path / "neg.csv", y)),
+                     "--model", str(model_dir))
+    assert_one_error_line(rc, err, "column 'y2' is -0.5;")
+    assert "np.float64" not in err
+    site = tmp_path / "site"
+    site.mkdir()
+    (site / "index.html").write_text("<html>mine</html>")
+    rc, _, err = run(capsys, "viscosity", "estimate", "--viscosity", "30", "--steps", "1", "--model", str(model_dir),
+                     "--report", str(site))
+    assert_one_error_line(rc, err, "holds an index.html that bayesense did not write")
+
+
+def test_demo_help_says_what_viscosity_does_and_a_training_liquid_is_accepted(capsys, monkeypatch, tmp_path):
+    """G: `demo --viscosity` may be a training liquid's viscosity; the help no longer says otherwise."""
+    from bayesense import cli_demo
+
+    rc, out, _ = run(capsys, "demo", "--help")
+    text = " ".join(out.replace("│", " ").split())
+    assert rc == 0 and "not a training liquid" not in text and "0.1 … 10000" in text
+    seen = {}
+
+    def fake_demo(**kw):
+        seen.update(kw)
+        return {"report": kw["report_dir"], "seconds": 0.0}
+
+    monkeypatch.setattr(cli_demo, "run_demo", fake_demo)
+    rc, _, err = run(capsys, "demo", "--viscosity", "120", "--report", str(tmp_path / "demo"))
+    assert rc == 0, err
+    assert seen["viscosity_cst"] == 120.0

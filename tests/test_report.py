@@ -130,7 +130,8 @@ def test_a_report_never_overwrites_what_bayesense_did_not_write(tmp_path, figs):
         d = tmp_path / f"site-{name}"
         d.mkdir()
         (d / name).write_text("<html>my site</html>")
-        with pytest.raises(OutputPathError, match=f"holds a {name} that bayesense did not write"):
+        article = "an" if name == "index.html" else "a"
+        with pytest.raises(OutputPathError, match=f"holds {article} {name} that bayesense did not write"):
             R.write_report(d, "t", sections(a, b), {})
         assert sorted(p.name for p in d.iterdir()) == [name]
         assert (d / name).read_text() == "<html>my site</html>"

@@ -165,7 +165,9 @@ def test_parquet_round_trip_and_errors(tmp_path):
 def _viscosity_cols(n, rng, theta=None):
     cols = {} if theta is None else {"log10_cst": theta}
     cols.update({"frequency_hz": rng.uniform(0.3, 1.1, n), "angle_deg": rng.uniform(-25, 25, n)})
-    cols.update({f"y{k}": rng.uniform(0, 0.2, n) for k in range(11)})
+    y = np.column_stack([rng.uniform(0, 0.2, n) for _ in range(11)])
+    y /= y.sum(1, keepdims=True)  # band powers: each row sums to 1
+    cols.update({f"y{k}": y[:, k] for k in range(11)})
     return cols
 
 
@@ -197,7 +199,8 @@ def test_viscosity_training_table(tmp_path):
 def test_viscosity_observations_custom_columns(tmp_path):
     rng = np.random.default_rng(3)
     cols = {"f": rng.uniform(0.3, 1.1, 4), "phi": rng.uniform(-25, 25, 4)}
-    cols.update({f"feat{k}": rng.uniform(0, 0.2, 4) for k in range(11)})
+    y = np.column_stack([rng.uniform(0, 0.2, 4) for _ in range(11)])
+    cols.update({f"feat{k}": y[:, k] / y.sum(1) for k in range(11)})
     act, y = read_viscosity_observations(write_csv(tmp_path / "o.csv", cols), action_cols="f, phi",
                                          feature_prefix="feat")
     np.testing.assert_array_equal(act, np.column_stack([cols["f"], cols["phi"]]))

@@ -90,8 +90,9 @@ def viscosity_train(
     kind: str = typer.Option("auto", "--kind", help="Sparse GP approximation: 'fitc' (the paper's SPGP), "
                              "'vfe' (Titsias), or 'auto' = fit both and keep the one with the lower "
                              "validation NLL."),
-    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig (paper: 5070; "
-                               "30 … 100000)."),
+    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the simulated rig: "
+                               "30 … 100000, a multiple of 3 (the three training liquids get equal shares; paper: "
+                               "5070). Not with --data."),
     data: Path = typer.Option(None, "--data", help="Train from your own table (CSV/Parquet) instead of the "
                               "simulated rig; see README 'Your own data'."),
     theta_col: str = typer.Option("log10_cst", "--theta-col", help="Column of the hidden parameter (with --data)."),
@@ -109,10 +110,13 @@ def viscosity_train(
     time_col: str = typer.Option("time_s", "--time-col", help="Raw form: optional frame-time column (s), checked "
                                  "against --rate within each sample."),
     rate: float = typer.Option(None, "--rate", help="Raw form: frame rate in Hz (default: the simulated sensor's, 30)."),
+    ctx: typer.Context = None,
 ):
     """Collect training data on the simulated rig (or read --data) and fit the sparse-GP sensor model."""
     from .experiments import viscosity as V
     from .progress import progress_bar
+
+    _refuse_inapplicable(ctx, data is not None)
 
     columns = {"theta_col": theta_col, "action_cols": action_cols, "feature_prefix": feature_prefix, "form": form,
                "texel_prefix": texel_prefix, "sample_col": sample_col, "group_col": group_col or None,
@@ -136,13 +140,36 @@ def viscosity_train(
         console.print(f"(the commands' default model is the shipped one; use this one with --model {path})", markup=False, highlight=False)
 
 
+_DATA_ONLY = ("theta_col", "action_cols", "feature_prefix", "form", "texel_prefix", "sample_col", "group_col",
+              "time_col", "rate")
+
+
+def _refuse_inapplicable(ctx, with_data: bool) -> None:
+    """`train`: --points applies to the simulated rig only, the column and form options to --data only;
+    one given where it does not apply is refused (not ignored). Options left at their defaults are fine."""
+    if ctx is None:  # called as a plain function: nothing tells a given option from a default
+        return
+    given = [p for p in ctx.command.params  # typer vendors click: its ParameterSource enum, by name
+             if p.name and getattr(ctx.get_parameter_source(p.name), "name", "DEFAULT") != "DEFAULT"]
+    names = {p.name: p.opts[0] for p in given}
+    if with_data and "points" in names:
+        raise ConfigError("--points is the number of recordings to collect on the simulated rig; it does not apply "
+                          "to --data (the file's rows are the training set)")
+    extra = [names[n] for n in _DATA_ONLY if n in names]
+    if not with_data and extra:
+        raise ConfigError(f"{', '.join(extra)} {'describes' if len(extra) == 1 else 'describe'} a --data file; "
+                          f"{'it does' if len(extra) == 1 else 'they do'} not apply to training on the simulated "
+                          "rig (give --data FILE, or leave "
+                          f"{'it' if len(extra) == 1 else 'them'} out)")
+
+
 @viscosity_app.command("export-data")
 def viscosity_export_data(
     out: Path = typer.Option(..., "--out", help="File to write (.csv, or .parquet with the 'data' extra)."),
     raw: bool = typer.Option(False, "--raw", metavar="", help="Write the raw form (one row per frame, texel0..texel53) instead "
                              "of the feature form (one row per recording, y0..y10)."),
-    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig (paper: 5070; "
-                               "30 … 100000)."),
+    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig: 30 … 100000, a "
+                               "multiple of 3 (the three training liquids get equal shares; paper: 5070)."),
     seed: int = seed_option(),
 ):
     """Write the simulated training set that `train --seed S --points N` uses, as a file for `train --data`."""
@@ -160,10 +187,11 @@ def viscosity_estimate(
     viscosity: float = typer.Option(None, "--viscosity", help="Kinematic viscosity of the simulated bottle's "
                                     "liquid, in cSt: 0.1 … 10000 (θ = log10 cSt in [-1, 4]); trained on 1, 120, "
                                     "1200."),
-    density: float = typer.Option(None, "--density", help="Density of the simulated bottle's liquid, in kg/m³ (> 0; "
-                                  "it sets the 160 g fill height, hence the slosh mode, which the model does not "
-                                  "see). Default: the paper's liquid of that viscosity, else a glycerol-water mix. "
-                                  "Simulated runs only."),
+    density: float = typer.Option(None, "--density", help="Density of the simulated bottle's liquid, in kg/m³: "
+                                  "209.6 … 2794 (the 160 g must fit in the bottle and fill it at least 0.2 × its "
+                                  "radius deep, the shallowest fill its slosh model is meant for). It sets the fill "
+                                  "height, hence the slosh mode, which the model does not see. Default: the paper's "
+                                  "liquid of that viscosity, else a glycerol-water mix. Simulated runs only."),
     strategy: str = typer.Option(None, "--strategy", help="How each next action is chosen: active (maximize the "
                                  "mutual information, default), random (uniform over the box), grid (a grid "
                                  "visited over the run) or frequency (a frequency sweep at 0°). Simulated runs only."),

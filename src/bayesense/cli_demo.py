@@ -123,14 +123,16 @@ def _demo_report(out: Path, active, random, ev, signal, methods, summary, models
 @app.command("demo")
 def demo(
     seed: int = seed_option(),
-    viscosity: float = typer.Option(300.0, "--viscosity", help="Viscosity of the demo bottle in cSt (not a training liquid)."),
+    viscosity: float = typer.Option(300.0, "--viscosity", help="Viscosity of the demo bottle in cSt, 0.1 … 10000. "
+                                   "The default, 300, is none of the training liquids (1, 120, 1200 cSt): the model "
+                                   "estimates a liquid it never saw; a training liquid's viscosity works too."),
     signal: str = typer.Option("test3", "--signal", help="Soft-robot test signal: test1 | test2 | test3 (test3 hides a +5 kPa offset)."),
     report: Path = typer.Option(Path("out/demo"), "--report", help="Folder for the HTML report (index.html + figures)."),
 ):
     """Run both problems on built-in defaults and write a report.
 
-    Active viscosity estimation on a bottle the model never saw, then soft-robot angle estimation
-    with GPR+EKF and VaI+PF against the baselines."""
+    Active viscosity estimation on a bottle the model never saw (by default), then
+    soft-robot angle estimation with GPR+EKF and VaI+PF against the baselines."""
     from .errors import ConfigError
     from .experiments.viscosity import _check_viscosity
 

@@ -243,8 +243,8 @@ def check_output_dir(path, option: str, files: dict[str, Predicate] | None = Non
             raise OutputPathError(f"{option} {folder}: would overwrite {name}, an input of this command; "
                                   "give another folder")
         if not f.is_file() or not ours(f):
-            raise OutputPathError(f"{option} {folder}: holds a {name} that bayesense did not write; refusing to "
-                                  "overwrite it (move it or give another folder)")
+            raise OutputPathError(f"{option} {folder}: holds {'an' if name[:1].lower() in 'aeiou' else 'a'} {name} "
+                                  "that bayesense did not write; refusing to overwrite it (move it or give another folder)")
     if probe:
         _probe(folder, option, folder)
     return folder

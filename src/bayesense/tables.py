@@ -430,6 +430,9 @@ def read_viscosity_samples(path, *, theta_col: str | None = "log10_cst", action_
     if kind == "raw":
         return _read_raw(table, theta_col=theta_col, acols=acols, texel_prefix=texel_prefix, sample_col=sample_col,
                          group_col=group_col, time_col=time_col, rate_hz=rate)
+    if rate_hz is not None:
+        raise ConfigError(f"{table.path} is in the feature form (one row per sample, {fcols[0]}..{fcols[-1]}); a frame "
+                          "rate (--rate) applies to the raw form only (one row per frame, texel columns)")
     theta = _theta(table, theta_col) if theta_col is not None else None
     require_columns(table, acols + fcols, "actions and the 11 feature columns")
     actions = np.column_stack([numeric_column(table, c) for c in acols])
@@ -439,14 +442,26 @@ def read_viscosity_samples(path, *, theta_col: str | None = "log10_cst", action_
     return ViscositySamples(theta, actions, feats, groups, "features", None, np.arange(table.num_rows))
 
 
+BAND_SUM_TOL = 1e-3  # |row sum - 1| allowed: values written with a few decimals (11 × 0.5e-4 rounding < 1e-3)
+
+
 def _check_band_powers(table: Table, feats: np.ndarray, names: list[str]) -> None:
-    """The feature form holds the paper's normalized spectrum (band powers summing to 1): every value in [0, 1]."""
+    """The feature form holds the paper's normalized spectrum (band powers summing to 1): every value
+    in [0, 1] and each row summing to 1 within :data:`BAND_SUM_TOL` (an all-zero row, a recording
+    without power in the band, is left to the caller: training keeps it, estimation refuses it)."""
     bad = np.argwhere((feats < 0) | (feats > 1 + 1e-9))
     if bad.size:
         i, j = bad[0]
-        where = table.where(i) if table.rows is not None else f"row {i + 1}"
-        raise DataFileError(f"{table.path}: {where} column '{names[j]}' is {feats[i, j]!r}; the features are band "
-                            "powers normalized over 1.35–2.9 Hz (each in [0, 1], a row summing to 1)")
+        raise DataFileError(f"{table.path}: {table.where(int(i))} column '{names[j]}' is {float(feats[i, j])!r}; the "
+                            "features are band powers normalized over 1.35–2.9 Hz (each in [0, 1], a row summing "
+                            "to 1)")
+    sums = feats.sum(1)
+    off = np.flatnonzero((sums > 0) & ~(np.abs(sums - 1.0) <= BAND_SUM_TOL))
+    if off.size:
+        i = int(off[0])
+        raise DataFileError(f"{table.path}: {table.where(i)} columns {names[0]}..{names[-1]} sum to "
+                            f"{float(sums[i]):.6g}; the features are band powers normalized over 1.35–2.9 Hz, so "
+                            f"each row sums to 1 (within {BAND_SUM_TOL:g})")
 
 
 MIN_TRAINING_SAMPLES = 30

@@ -639,8 +639,16 @@ def _sha256(path: Path) -> str:
 
 def check_models_output(out_dir, inputs=(), option: str = "--out") -> Path:
     """Validate a model folder before training: new, or holding bayesense's files under the names
-    :func:`save_models` writes (which it replaces; other files in the folder stay)."""
+    :func:`save_models` writes (which it replaces; other files in the folder stay). A folder
+    holding a viscosity sensor model (``model.safetensors``) is refused: the two would mix."""
+    from ..errors import OutputPathError
     from ..outputs import check_output_dir, is_bayesense_model
+    from .viscosity import is_viscosity_model_file
+
+    visc = Path(out_dir) / "model.safetensors"
+    if str(out_dir).strip() and visc.is_file() and visc.stat().st_size > 0 and is_viscosity_model_file(visc):
+        raise OutputPathError(f"{option} {out_dir}: holds a viscosity sensor model (model.safetensors); soft-robot "
+                              "models need a folder of their own, not mixed with it; give another folder")
 
     def manifest_ok(f: Path) -> bool:
         try:

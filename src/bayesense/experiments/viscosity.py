@@ -168,6 +168,8 @@ def train_sensor_model(
         s = read_viscosity_training(data, **opts)
         theta, actions, feats, groups = s.theta, s.actions, s.features, s.groups
         source = str(data)
+        check_training_set(theta, actions, feats, where=source, theta_col=opts.get("theta_col") or "log10_cst",
+                           action_cols=opts.get("action_cols") or "frequency_hz,angle_deg")
     else:
         check_points(n_points)
         from ..sim.bottle_data import collect_training_data
@@ -254,6 +256,33 @@ def train_sensor_model(
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
 
 
+def check_training_set(theta, actions, features, *, where: str = "the training data", theta_col: str = "log10_cst",
+                       action_cols: str = "frequency_hz,angle_deg") -> None:
+    """Refuse training data that cannot identify viscosity, before any fit: the sensor model maps
+    (θ, action) to the features, so it needs at least 2 distinct θ levels, at least 2 distinct actions
+    and features that vary over the rows (a constant target has no signal variance to fit).
+
+    Raises:
+        InsufficientDataError: naming what does not vary (by its column names).
+    """
+    th = np.unique(np.asarray(theta, dtype=np.float64))
+    if th.size < 2:
+        raise InsufficientDataError(f"{where}: training needs recordings of at least 2 distinct viscosities "
+                                    f"({theta_col}), got {th.size} (every row has {theta_col} = {float(th[0]):g}); "
+                                    "the model learns how the features change with the viscosity")
+    a = np.unique(np.asarray(actions, dtype=np.float64), axis=0)
+    if a.shape[0] < 2:
+        names = [c.strip() for c in action_cols.split(",")]
+        same = ", ".join(f"{n} = {v:g}" for n, v in zip(names, a[0], strict=False))
+        raise InsufficientDataError(f"{where}: training needs at least 2 distinct actions ({', '.join(names)}), got 1 "
+                                    f"(every row has {same}); the model learns how the features change with the "
+                                    "action")
+    y = np.asarray(features, dtype=np.float64)
+    if not (y.max(0) > y.min(0)).any():
+        raise InsufficientDataError(f"{where}: the features do not vary over the rows (every row has the same "
+                                    f"{y.shape[1]} feature values); there is nothing to fit")
+
+
 def leave_one_liquid_out(gp: GP, X: torch.Tensor, Y: torch.Tensor, theta_grad: bool = False):
     """Each training level predicted by the model conditioned on the other levels only.
 
@@ -328,6 +357,7 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, no
 
 
 BAND_POWER_TOL = 1e-9  # the rule of a feature table (bayesense.tables): each value in [0, 1 + 1e-9]
+BAND_SUM_TOL = 1e-3  # and each row's sum within 1e-3 of 1 (bayesense.tables.BAND_SUM_TOL)
 
 
 def _numeric(v, name: str) -> np.ndarray:
@@ -340,10 +370,12 @@ def _numeric(v, name: str) -> np.ndarray:
 
 def check_band_powers(y: np.ndarray, name: str = "observation") -> None:
     """Refuse what cannot be the paper's feature: normalized band powers, each in [0, 1] (the
-    tolerance of a feature table, :data:`BAND_POWER_TOL`), a row not all zero (it sums to 1).
+    tolerance of a feature table, :data:`BAND_POWER_TOL`), a row summing to 1 (within
+    :data:`BAND_SUM_TOL`, as a feature table's rows must).
 
     Raises:
-        NonFiniteError: NaN/inf. OutOfDomainError: a value outside [0, 1], or a row of zeros.
+        NonFiniteError: NaN/inf. OutOfDomainError: a value outside [0, 1], a row of zeros, or a
+            row whose sum is not 1.
     """
     if not np.isfinite(y).all():
         raise NonFiniteError(f"{name} holds NaN/inf values; {N_FEATURES} finite feature values are required")
@@ -352,9 +384,15 @@ def check_band_powers(y: np.ndarray, name: str = "observation") -> None:
         raise OutOfDomainError(f"{name}[{', '.join(str(int(i)) for i in bad)}] is {float(y[tuple(bad)])!r}; the "
                                "features are band powers normalized over 1.35–2.9 Hz (each in [0, 1], a row summing "
                                "to 1, as bayesense.features.tactile.features_from_texels returns them)")
-    if (y.reshape(-1, y.shape[-1]).sum(-1) <= 0).any():
+    sums = y.reshape(-1, y.shape[-1]).sum(-1)
+    if (sums <= 0).any():
         raise OutOfDomainError(f"{name} is all zeros; the features are band powers normalized over 1.35–2.9 Hz "
                                "(a row summing to 1): a recording without power in the band has no feature")
+    off = np.flatnonzero(~(np.abs(sums - 1.0) <= BAND_SUM_TOL))
+    if off.size:
+        which = f"{name} row {int(off[0]) + 1}" if y.ndim == 2 else name
+        raise OutOfDomainError(f"{which} sums to {float(sums[off[0]]):.6g}; the features are band powers normalized "
+                               f"over 1.35–2.9 Hz, so each row sums to 1 (within {BAND_SUM_TOL:g})")
 
 
 def model_observation(gp: GP, features, action=None) -> torch.Tensor:
@@ -438,6 +476,19 @@ def _model_path(path, what: str) -> Path:
     return _resolve(path)
 
 
+SOFTROBOT_MANIFEST = "models.json"  # bayesense.experiments.softrobot.MANIFEST (not imported: it loads torch models)
+
+
+def _softrobot_folder(path: Path) -> Path | None:
+    """The soft-robot model folder that ``path`` (a resolved viscosity model path) points into:
+    its manifest itself, or ``model.safetensors`` in a folder holding a soft-robot manifest; else None."""
+    if path.name == SOFTROBOT_MANIFEST and path.is_file():
+        return path.parent
+    if path.name != SOFTROBOT_MANIFEST and (path.parent / SOFTROBOT_MANIFEST).is_file():
+        return path.parent
+    return None
+
+
 def is_viscosity_model_file(path: Path) -> bool:
     """An empty file, or a bayesense GP model file of this experiment (by its header only): what
     :func:`save_sensor_model` may replace. Another experiment's model is not."""
@@ -473,6 +524,11 @@ def check_model_output(out=None, inputs=(), option: str = "--out") -> Path:
     from ..outputs import check_output_file, is_bayesense_model
 
     path = _model_path(out, "the model path") if out is not None else _cache_model_path()
+    soft = _softrobot_folder(path)
+    if soft is not None:
+        where = "is" if out is not None and soft == Path(out) else f"is inside {soft}, which is"
+        raise OutputPathError(f"{option} {out}: {where} a soft-robot model folder ({SOFTROBOT_MANIFEST}); a viscosity "
+                              "model needs a folder (or file) of its own, not mixed with those; give another path")
     if path.is_file() and is_bayesense_model(path) and not is_viscosity_model_file(path):
         raise OutputPathError(f"{option} {path}: holds a bayesense model that is not a {EXPERIMENT} sensor model "
                               "(another experiment's); refusing to overwrite it (give another path)")
@@ -509,6 +565,11 @@ def load_sensor_model(path=None, progress_console=None) -> GP:
     """
     if path is not None:
         p = _model_path(path, "the model path")
+        soft = _softrobot_folder(p)
+        if soft is not None and not (p.name != SOFTROBOT_MANIFEST and p.is_file()):
+            raise ModelFileError(f"{path}: this is a soft-robot model folder ({SOFTROBOT_MANIFEST}); expected a "
+                                 "viscosity model (a folder holding model.safetensors, or the file itself, from "
+                                 "`bayesense viscosity train`)")
         if not p.exists():
             raise ModelFileError(f"no model at {p}; train one with `bayesense viscosity train --out {path}`")
         gp = load(p, expect_experiment=EXPERIMENT)
@@ -762,16 +823,23 @@ def _check_steps(steps) -> int:
 
 
 def check_points(n_points) -> int:
-    """Training recordings to collect: an integer in 30 … :data:`MAX_POINTS`."""
+    """Training recordings to collect: an integer in 30 … :data:`MAX_POINTS`, a multiple of the 3
+    training liquids (each gets an equal share)."""
     from ..tables import MIN_TRAINING_SAMPLES
 
     try:
-        ok = int(n_points) == n_points
+        ok = int(n_points) == n_points and not isinstance(n_points, bool)
     except (TypeError, ValueError, OverflowError):
         ok = False
     if not ok or not MIN_TRAINING_SAMPLES <= n_points <= MAX_POINTS:
         raise ConfigError(f"the number of training recordings (n_points, --points) must be an integer in "
                           f"{MIN_TRAINING_SAMPLES} … {MAX_POINTS}, got {n_points!r}")
+    n, k = int(n_points), len(TRAIN_THETA)
+    if n % k:
+        near = [m for m in (n // k * k, n // k * k + k) if MIN_TRAINING_SAMPLES <= m <= MAX_POINTS]
+        raise ConfigError(f"the number of training recordings (n_points, --points) must be a multiple of the {k} "
+                          f"training liquids (each gets an equal share); got {n} (nearest: "
+                          f"{' or '.join(map(str, near))})")
     return int(n_points)
 
 
@@ -921,14 +989,17 @@ def check_liquid(viscosity_cst: float, density_kg_m3: float | None = None, rig=N
 
     Raises:
         OutOfDomainError: a viscosity outside the rig's domain, a density that is not a finite
-            number > 0, or contents that do not fit in the bottle (density too low for 160 g).
+            number > 0, contents that do not fit in the bottle (density too low for 160 g), or a fill
+            too shallow for the slosh model (density too high:
+            :func:`bayesense.sim.bottle.density_range_kg_m3`, 209.6 … 2794 kg/m³ by default).
     """
     from ..sim.bottle import BottleRig, Liquid, _check_fits, liquid_from_viscosity
 
     if density_kg_m3 is None:
         liquid = liquid_from_viscosity(viscosity_cst)
     else:
-        liquid = Liquid(f"{float(viscosity_cst):g} cSt at {density_kg_m3!r} kg/m³", viscosity_cst, density_kg_m3)
+        rho = f"{density_kg_m3:g}" if is_finite_real(density_kg_m3) else repr(density_kg_m3)
+        liquid = Liquid(f"{float(viscosity_cst):g} cSt at {rho} kg/m³", viscosity_cst, density_kg_m3)
     _check_fits([liquid], (rig or BottleRig()).config)
     return liquid
 

@@ -147,6 +147,7 @@ __all__ = [
     "ALL_LIQUIDS",
     "FRAME_RATE_HZ",
     "GLYCERINE",
+    "MIN_FILL_RADIUS_RATIO",
     "MIX_30",
     "MOTOR_OIL",
     "N_PADS",
@@ -167,6 +168,7 @@ __all__ = [
     "SloshParameters",
     "check_action",
     "damping_ratio",
+    "density_range_kg_m3",
     "fill_height_m",
     "glycerol_water_density",
     "integrate_slosh",
@@ -185,6 +187,14 @@ XI_1 = 1.841  # first root of J1'(x) = 0: first antisymmetric slosh mode of a cy
 SP106_MASS_DENOM = 2.2  # m1 = m R/(2.2 h) tanh(xi h/R): 2.2 ~ xi (xi^2 - 1) / 2 = 2.199 (SP-106 Table 6.1)
 STEPHENS_BL_COEF = 0.79  # 4.98 / (2 pi): log decrement -> damping ratio (Stephens et al. 1962, TN D-1367)
 STEPHENS_BRACKET_COEF = 0.318  # same source; "verify before relying on the constants" (SPEC)
+# Shallowest fill the slosh model is used for, as a fraction of the radius: h >= 0.2 R (chosen; 9 mm,
+# ~2800 kg/m³ for 160 g in this bottle). The one-mode linear pendulum (SP-106, Dodge 2000) assumes a
+# small wave amplitude against the depth; as h/R -> 0 the mode becomes a shallow-water wave whose
+# response to the 15° shake is no longer small against h (bores, hydraulic jumps), and the Stephens
+# damping's bottom term 1/sinh(xi h/R), fitted on fills of order R, takes over (at 0.2 R the bracket
+# is 2.5, at the training liquids' 0.44-0.64 R 1.5-1.3; at 1e8 kg/m³ the integration overflows). The
+# training liquids sit well inside; 0.2 R leaves room for liquids up to ~2.2x glycerine's density.
+MIN_FILL_RADIUS_RATIO = 0.2
 
 LIQUID_MASS_KG = 0.160  # contents matched to 160 g (paper 000 §IV-A)
 BOTTLE_RADIUS_M = 0.045  # inner radius (assumed; chosen so f1 is at the top of the feature band)
@@ -633,17 +643,42 @@ def _one_action(frequency_hz, angle_deg) -> tuple[np.ndarray, np.ndarray]:
     return f, a
 
 
+def density_range_kg_m3(cfg: BottleRigConfig | None = None) -> tuple[float, float]:
+    """The densities the rig simulates, ``(lo, hi)`` kg/m³: above ``lo`` the contents fit in the
+    bottle (fill below its height); up to ``hi`` they fill at least :data:`MIN_FILL_RADIUS_RATIO`
+    × R, the shallowest fill the one-mode linear slosh model is meant for. (209.6, 2794) by default."""
+    cfg = _as_config(cfg)
+    area = math.pi * cfg.radius_m**2
+    return (cfg.liquid_mass_kg / (area * cfg.bottle_height_m),
+            cfg.liquid_mass_kg / (area * MIN_FILL_RADIUS_RATIO * cfg.radius_m))
+
+
+def _liquid_label(liq: Liquid) -> str:
+    """``liquid 'name' (ρ kg/m³)`` for messages (the density left out when the name gives it)."""
+    return f"liquid {liq.name!r}" + ("" if "kg/m³" in liq.name else f" ({liq.density_kg_m3:g} kg/m³)")
+
+
 def _check_fits(liquids: Sequence[Liquid], cfg: BottleRigConfig) -> None:
-    """OutOfDomainError when a liquid's contents do not fit in the bottle (fill height above its height)."""
+    """OutOfDomainError when a liquid's contents do not fit in the bottle (fill height above its
+    height) or fill it too shallowly for the slosh model (below :data:`MIN_FILL_RADIUS_RATIO` × R)."""
     h = fill_height_m(np.array([liq.density_kg_m3 for liq in liquids]), cfg.liquid_mass_kg, cfg.radius_m)
+    rho_min, rho_max = density_range_kg_m3(cfg)
+    span = f"density in ({rho_min:.4g}, {rho_max:.4g}] kg/m³ with this configuration"
     bad = np.flatnonzero(~(h < cfg.bottle_height_m))
     if bad.size:
         liq = liquids[int(bad[0])]
-        rho_min = cfg.liquid_mass_kg / (math.pi * cfg.radius_m**2 * cfg.bottle_height_m)
         raise OutOfDomainError(
-            f"liquid {liq.name!r} ({liq.density_kg_m3:g} kg/m³): {cfg.liquid_mass_kg:g} kg fills "
+            f"{_liquid_label(liq)}: {cfg.liquid_mass_kg:g} kg fills "
             f"{h[bad[0]] * 1e3:.4g} mm of the {cfg.bottle_height_m * 1e3:g} mm bottle; the contents must fit "
-            f"(density > {rho_min:.4g} kg/m³ with this configuration)")
+            f"({span})")
+    h_min = MIN_FILL_RADIUS_RATIO * cfg.radius_m
+    bad = np.flatnonzero(~(h >= h_min * (1 - 1e-12)))
+    if bad.size:
+        liq = liquids[int(bad[0])]
+        raise OutOfDomainError(
+            f"{_liquid_label(liq)}: {cfg.liquid_mass_kg:g} kg fills only {h[bad[0]] * 1e3:.4g} mm of the "
+            f"{cfg.radius_m * 1e3:g} mm-radius bottle, shallower than {MIN_FILL_RADIUS_RATIO:g} × radius = "
+            f"{h_min * 1e3:.4g} mm, the shallowest fill its one-mode linear slosh model is meant for ({span})")
 
 
 def _check_grasp(grasp, cfg: BottleRigConfig) -> Grasp:
