@@ -313,7 +313,8 @@ def test_outputs_are_checked_first_and_never_replace_foreign_files(model_dir, tm
     notes.write_text("a,b\n1,2\n")
     for argv, needle in (
         (["softrobot", "export-data", "--out", str(notes)], "is not a log export written by bayesense"),
-        (["softrobot", "filter", "--model", str(model_dir), "--json", str(notes)], "is not a JSON result"),
+        (["softrobot", "filter", "--model", str(model_dir), "--json", str(notes)],
+         "is not a softrobot filter result written by bayesense"),
         (["softrobot", "filter", "--model", str(model_dir), "--report", str(notes)], "is a file, not a folder"),
         (["softrobot", "benchmark", "--quick", "--model", str(model_dir), "--out", str(notes)], "is a file"),
         (["softrobot", "train", "--quick", "--out", str(notes)], "is a file, not a folder"),
@@ -327,7 +328,62 @@ def test_outputs_are_checked_first_and_never_replace_foreign_files(model_dir, tm
     log = tmp_path / "log.csv"
     for _ in range(2):  # the second export replaces the first
         assert main(["softrobot", "export-data", "--out", str(log), "--signal", "test1"]) == 0
-    assert log.read_text().splitlines()[0] == "time_s,pressure_kpa,sensor_v,angle_deg"
+    first, header = log.read_text().splitlines()[:2]
+    assert first.startswith("# bayesense ") and first.endswith(": softrobot export-data --signal test1 "
+                                                                  "--angle camera --seed 0")
+    assert header == "time_s,pressure_kpa,sensor_v,angle_deg"
+
+
+def test_outputs_never_replace_a_users_log_or_another_kinds_result(model_dir, logs, tmp_path, capsys):
+    """The README's log header with the user's rows is the user's data, not an export: refused.
+    A viscosity estimate's JSON is not a filter result, nor a filter --csv an export: refused before
+    any filtering, each file byte for byte as it was."""
+    mine = tmp_path / "my_lab_log.csv"
+    mine.write_text("time_s,pressure_kpa,sensor_v,angle_deg\n0.0,0.0,0.023828,-0.577\n0.04,0.073,0.023840,0.707\n")
+    estimate = tmp_path / "e_cross.json"
+    estimate.write_text(json.dumps({"result": "viscosity estimate", "strategy": "active", "true_log10_cst": 2.0,
+                                    "prior": {}, "seed": 0, "steps": [], "bayesense_version": "0.1.0"}))
+    old = tmp_path / "e_old.json"  # an estimate of before "result": told by its keys
+    old.write_text(json.dumps({"strategy": "active", "true_log10_cst": 2.0, "prior": {}, "seed": 0, "steps": []}))
+    csv_out = tmp_path / "est.csv"
+    assert main(["softrobot", "filter", "--data", str(logs / "test1.csv"), "--model", str(model_dir), "--method",
+                 "polyfit", "--csv", str(csv_out)]) == 0
+    assert csv_out.read_text().startswith("# bayesense ")
+    data = ["--data", str(logs / "test1.csv"), "--model", str(model_dir), "--method", "gpr-ekf,polyfit"]
+    for argv, victim, needle in (
+        (["export-data", "--out", str(mine), "--signal", "test1"], mine,
+         "exists and is not a log export written by bayesense"),
+        (["filter", *data, "--json", str(estimate)], estimate,
+         "exists and is a bayesense viscosity estimate result, not a softrobot filter result"),
+        (["filter", *data, "--json", str(old)], old, "is a bayesense viscosity estimate result"),
+        (["export-data", "--out", str(csv_out), "--signal", "test1"], csv_out,
+         "is another kind of bayesense table (bayesense "),
+        (["filter", *data, "--csv", str(logs / "train.csv")], logs / "train.csv", "another kind of bayesense table"),
+    ):
+        before = victim.read_bytes()
+        capsys.readouterr()
+        assert main(["softrobot", *argv]) == 2, argv
+        captured = capsys.readouterr()
+        lines = [ln for ln in captured.err.splitlines() if ln.strip()]
+        assert len(lines) == 1 and lines[0].startswith("error:") and needle in lines[0], (argv, lines)
+        assert "polyfit" not in captured.out and victim.read_bytes() == before
+
+
+def test_a_full_disk_is_one_error_line(model_dir, tmp_path, monkeypatch, capsys):
+    """ENOSPC (simulated: conftest.fill_the_disk) on an export or the models: one line naming the
+    path, exit 2, no folder left behind."""
+    from conftest import fill_the_disk
+
+    fill_the_disk(monkeypatch)
+    tiny = tmp_path / "tiny"
+    for argv, path in ((["export-data", "--out", str(tiny / "x.csv"), "--signal", "test1"], tiny / "x.csv"),
+                       (["train", "--quick", "--out", str(tiny / "m")], tiny / "m")):
+        capsys.readouterr()
+        assert main(["softrobot", *argv]) == 2, argv
+        lines = _err_lines(capsys)
+        assert [ln for ln in lines if "error" in ln] == lines[-1:], lines
+        assert lines[-1].startswith(f"error: cannot write {path}: No space left on device"), lines
+        assert not tiny.exists(), argv
 
 
 def test_a_result_never_lands_in_the_model_folder_it_reads(model_dir, tmp_path, capsys):

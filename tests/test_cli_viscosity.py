@@ -279,7 +279,7 @@ def test_outputs_never_replace_what_bayesense_did_not_write(capsys, model_dir, t
     notes.write_text("my notes")
     base = ["viscosity", "estimate", "--viscosity", "30", "--steps", "2", "--model", str(model_dir)]
     rc, out, err = run(capsys, *base, "--json", str(notes))
-    assert_one_error_line(rc, err, "is not a JSON result written by bayesense")
+    assert_one_error_line(rc, err, "is not a viscosity estimate result written by bayesense")
     assert "step" not in out and notes.read_text() == "my notes"  # refused before the first step
     model_file = model_dir / "model.safetensors"
     before = model_file.read_bytes()
@@ -291,6 +291,15 @@ def test_outputs_never_replace_what_bayesense_did_not_write(capsys, model_dir, t
         rc, _, err = run(capsys, *base, "--json", str(res))
         assert rc == 0, err
     assert "bayesense_version" in json.loads(res.read_text())
+    assert json.loads(res.read_text())["result"] == "viscosity estimate"
+    soft = tmp_path / "soft.json"  # a result of another kind: refused, naming what it is and what would be written
+    soft.write_text(json.dumps({"result": "softrobot filter", "experiment": "softrobot", "methods": {},
+                                "bayesense_version": "0.1.0"}))
+    before = soft.read_bytes()
+    rc, out, err = run(capsys, *base, "--json", str(soft))
+    assert_one_error_line(rc, err, "exists and is a bayesense softrobot filter result, not a viscosity estimate "
+                          "result; refusing to replace it")
+    assert "step" not in out and soft.read_bytes() == before
     proj = tmp_path / "proj"
     (proj / "src").mkdir(parents=True)
     (proj / "src" / "main.py").write_text("code")
@@ -358,6 +367,23 @@ def test_benchmark_command_writes_json_figures_and_report(capsys, model_dir, tmp
     html = (rep / "index.html").read_text()
     assert html.count("data:image/png;base64,") == len(js["figures"]) >= 4
     assert "steps_to_match" in stdout
+    assert js["result"] == "viscosity benchmark"
+    # an estimate --json never replaces the benchmark's result (another kind), before any step
+    before = (out / "viscosity.json").read_bytes()
+    rc, stdout, err = run(capsys, "viscosity", "estimate", "--viscosity", "300", "--steps", "1", "--model",
+                          str(model_dir), "--json", str(out / "viscosity.json"))
+    assert_one_error_line(rc, err, "is a bayesense viscosity benchmark result, not a viscosity estimate result")
+    assert "step" not in stdout and (out / "viscosity.json").read_bytes() == before
+    # nor does a benchmark replace an estimate's result saved as its viscosity.json
+    est = tmp_path / "bench2"
+    est.mkdir()
+    rc, _, err = run(capsys, "viscosity", "estimate", "--viscosity", "300", "--steps", "1", "--model",
+                     str(model_dir), "--json", str(est / "viscosity.json"))
+    assert rc == 0, err
+    before = (est / "viscosity.json").read_bytes()
+    rc, _, err = run(capsys, "viscosity", "benchmark", "--quick", "--model", str(model_dir), "--out", str(est))
+    assert_one_error_line(rc, err, "holds a viscosity.json that is a bayesense viscosity estimate result")
+    assert (est / "viscosity.json").read_bytes() == before
 
 
 # ------------------------------------------------------------------------------------------------
@@ -490,6 +516,77 @@ def _feature_file_defects():
         "text": (head + "\n" + good + "\n" + good.replace("0.5", "fast", 1) + "\n", "row 2 (line 3) column 'frequency_hz'"),
         "NaN": (head + "\n" + good + "\n" + good[:-4] + "nan\n", "row 2 (line 3) column 'y10'"),
     }
+
+
+README_RAW_HEADER = "sample,grasp_id,log10_cst,frequency_hz,angle_deg,time_s,texel0,texel1,texel2"
+
+
+def test_export_data_never_replaces_a_users_file_in_the_documented_layout(capsys, tmp_path):
+    """The README's raw header with the user's rows is the user's data: refused, byte for byte kept;
+    so is an export without the marker line (another program's, or one of before the marker). An
+    export (with its marker) is replaced; it reads back with the marker skipped."""
+    from bayesense.tables import read_viscosity_training
+
+    assert README_RAW_HEADER in (Path(__file__).resolve().parents[1] / "README.md").read_text(encoding="utf-8")
+    mine = tmp_path / "my_lab_samples.csv"
+    mine.write_text(README_RAW_HEADER + "\n0,0,2.079,0.55,10.0,3.000,212,187,40\n0,0,2.079,0.55,10.0,3.033,215,185,41\n")
+    before = mine.read_bytes()
+    rc, _, err = run(capsys, "viscosity", "export-data", "--out", str(mine), "--raw", "--points", "30")
+    assert_one_error_line(rc, err, "exists and is not a training-data export written by bayesense",
+                          "# bayesense", "remove it or give another path")
+    assert mine.read_bytes() == before
+    f = tmp_path / "sim.csv"
+    for _ in range(2):  # the second export replaces the first
+        rc, _, err = run(capsys, "viscosity", "export-data", "--out", str(f), "--points", "30")
+        assert rc == 0, err
+    first, header = f.read_text().splitlines()[:2]
+    assert first.startswith("# bayesense ") and first.endswith(": viscosity export-data --points 30 --seed 0")
+    assert header.startswith("log10_cst,frequency_hz,angle_deg,grasp_id,y0")
+    assert read_viscosity_training(f).features.shape == (30, 11)
+    unmarked = tmp_path / "old_export.csv"  # the same export without its marker line
+    unmarked.write_text("\n".join(f.read_text().splitlines()[1:]) + "\n")
+    rc, _, err = run(capsys, "viscosity", "export-data", "--out", str(unmarked), "--points", "30")
+    assert_one_error_line(rc, err, "is not a training-data export written by bayesense")
+    from bayesense.experiments import softrobot_data as D
+
+    log = D.write_log(tmp_path / "log.csv", D.simulated_log("test1", 0)[0].segment(0, 40), source="a test")
+    rc, _, err = run(capsys, "viscosity", "export-data", "--out", str(log), "--points", "30")
+    assert_one_error_line(rc, err, "is another kind of bayesense table", "not a training-data export")
+
+
+def test_a_full_disk_is_one_error_line_naming_the_path(capsys, model_dir, tmp_path, monkeypatch):
+    """ENOSPC (simulated: conftest.fill_the_disk) while writing a result, a model or an export: one
+    line `error: cannot write PATH: No space left on device`, exit 2; the file that was there is
+    kept byte for byte, and the folder the command would have made is not left behind."""
+    from conftest import fill_the_disk
+
+    def trained(**_k):
+        gp = viscosity_gp()
+        return V.TrainResult(gp, {gp.kind: {"nll": 0.0, "rmse": 0.0, "seconds": 0.0}}, 1, 0)
+
+    monkeypatch.setattr(V, "train_sensor_model", trained)
+    res = tmp_path / "res.json"
+    rc, _, err = run(capsys, "viscosity", "estimate", "--viscosity", "300", "--steps", "1", "--model",
+                     str(model_dir), "--json", str(res))
+    assert rc == 0, err
+    before = res.read_bytes()
+    fill_the_disk(monkeypatch)
+    tiny = tmp_path / "tiny"
+    for argv, path in (
+        (["viscosity", "estimate", "--viscosity", "300", "--steps", "2", "--model", str(model_dir),
+          "--json", str(res)], res),
+        (["viscosity", "estimate", "--viscosity", "300", "--steps", "2", "--model", str(model_dir),
+          "--json", str(tiny / "x.json")], tiny / "x.json"),
+        (["viscosity", "train", "--points", "30", "--out", str(tiny / "m")], tiny / "m" / "model.safetensors"),
+        (["viscosity", "export-data", "--points", "30", "--out", str(tiny / "x.csv")], tiny / "x.csv"),
+    ):
+        rc, _, err = run(capsys, *argv)
+        lines = err.splitlines()  # after the work's (finished) progress bar, if any
+        assert rc == 2 and "Traceback" not in err and [ln for ln in lines if "error" in ln] == lines[-1:], err
+        assert lines[-1].startswith(f"error: cannot write {path}: No space left on device"), err
+        assert not tiny.exists(), argv
+    assert res.read_bytes() == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["res.json"]  # no temporary file either
 
 
 @pytest.mark.parametrize("defect", ["empty", "missing column", "text", "NaN"])

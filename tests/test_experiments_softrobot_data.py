@@ -44,7 +44,7 @@ def test_log_round_trips_bit_for_bit(tmp_path):
     back = D.read_log(D.write_log(tmp_path / "t.csv", rec), angle="required")
     for a in ("pressure_kpa", "sensor_v", "camera_deg"):
         np.testing.assert_array_equal(getattr(back, a), getattr(rec, a))
-    assert back.dt_s == rec.dt_s and back.line_numbers[0] == 2
+    assert back.dt_s == rec.dt_s and back.line_numbers[0] == 3  # after the marker line and the header
     pytest.importorskip("pyarrow")
     back = D.read_log(D.write_log(tmp_path / "t.parquet", rec), angle="required")
     np.testing.assert_array_equal(back.sensor_v, rec.sensor_v)
@@ -122,8 +122,8 @@ def test_filter_log_refuses_a_log_outside_the_trained_range_or_rate(trained, tmp
     rec = D.simulated_log("test1", 0)[0].segment(0, 40)
     u = rec.pressure_kpa.copy()
     u[17] = 80.0
-    path = D.write_log(tmp_path / "high.csv", replace(rec, pressure_kpa=u))
-    with pytest.raises(DataFileError, match=r"row 18 \(line 19\) column 'pressure_kpa' is 80 kPa"):
+    path = D.write_log(tmp_path / "high.csv", replace(rec, pressure_kpa=u))  # line 1: the marker
+    with pytest.raises(DataFileError, match=r"row 18 \(line 20\) column 'pressure_kpa' is 80 kPa"):
         S.filter_log(models, D.read_log(path), ["polyfit"])
     with pytest.raises(ConfigError, match="50 Hz"):
         S.filter_log(models, replace(rec, dt_s=0.02), ["polyfit"])

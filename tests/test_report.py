@@ -87,6 +87,7 @@ def test_write_report_contents(tmp_path, figs):
     assert "All good &amp; done." in html
     # the configuration and the versions
     assert json.loads((out / "config.json").read_text()) == {**json.loads(json.dumps(cfg, default=str)),
+                                                             "result": "report config",
                                                              "bayesense_version": R.__version__}
     assert "&quot;strategy&quot;: &quot;active&quot;" in html
     assert f"<td>torch</td><td>{torch.__version__}</td>" in html
@@ -229,6 +230,7 @@ def test_viscosity_run_report(tmp_path, with_signals):
     assert "<td>3</td><td>0.8</td><td>-15</td><td>1.45</td><td>0.5477</td>" in html  # step 3 row
     assert "true 1.470" in html
     assert json.loads((tmp_path / "run" / "config.json").read_text()) == {"viscosity_cst": 30.0, "steps": 3,
+                                                                        "result": "report config",
                                                                         "bayesense_version": R.__version__}
     assert leftovers(tmp_path) == []
 

@@ -109,13 +109,13 @@ def test_other_file_problems(tmp_path):
 
 def test_check_rate(tmp_path):
     t = read_table(write_csv(tmp_path / "r.csv", {"time_s": np.arange(10) * 0.04, "v": np.zeros(10)}))
-    assert check_rate(t, 25.0) == 25.0
-    with pytest.raises(DataFileError, match=r"row 2 \(line 3\) column 'time_s'.*rate 50 Hz"):
+    assert check_rate(t, 25.0) == 25.0  # write_csv's file: line 1 the marker, line 2 the header
+    with pytest.raises(DataFileError, match=r"row 2 \(line 4\) column 'time_s'.*rate 50 Hz"):
         check_rate(t, 50.0)
     t_bad = np.arange(10) * 0.04
-    t_bad[6] += 0.01  # the step into data row 7 (file line 8) is off by 25 %
+    t_bad[6] += 0.01  # the step into data row 7 (file line 9) is off by 25 %
     t = read_table(write_csv(tmp_path / "r2.csv", {"time_s": t_bad}))
-    with pytest.raises(DataFileError, match=r"row 7 \(line 8\) column 'time_s'"):
+    with pytest.raises(DataFileError, match=r"row 7 \(line 9\) column 'time_s'"):
         check_rate(t, 25.0)
     t_ok = np.arange(10) * 0.04
     t_ok[6] += 0.01 * 0.04  # within the 2 % tolerance
@@ -182,7 +182,7 @@ def test_viscosity_training_table(tmp_path):
     th2, _, _ = read_viscosity_training_table(write_csv(tmp_path / "cst.csv", cst))
     np.testing.assert_allclose(th2, cols["log10_cst"], rtol=0, atol=4e-16 * 3)
     cst["viscosity_cst"][4] = 0.0
-    with pytest.raises(DataFileError, match=r"row 5 \(line 6\) column 'viscosity_cst'"):
+    with pytest.raises(DataFileError, match=r"row 5 \(line 7\) column 'viscosity_cst'"):
         read_viscosity_training_table(write_csv(tmp_path / "cst0.csv", cst))
     few = {k: v[:10] for k, v in cols.items()}
     with pytest.raises(DataFileError, match="at least 30"):
@@ -346,7 +346,7 @@ def test_feature_form_grasp_ids_and_int_cells(tmp_path):
     cols = _viscosity_cols(30, rng, theta=rng.choice([0.0, 2.0, 3.0], 30))
     cols["grasp_id"] = np.repeat(np.array([5, 2, 9]), 10)  # integers are written as integers
     path = write_csv(tmp_path / "g.csv", cols)
-    assert path.read_text().splitlines()[1].split(",")[-1] == "5"
+    assert path.read_text().splitlines()[2].split(",")[-1] == "5"  # after the marker and the header
     s = read_viscosity_training(path)
     np.testing.assert_array_equal(s.groups, np.repeat([0, 1, 2], 10))  # codes in order of first appearance
     np.testing.assert_array_equal(s.features, np.column_stack([cols[f"y{k}"] for k in range(11)]))

@@ -65,7 +65,8 @@ def seed_option(default: int = 0, extra: str = ""):
 
 def _write_json(path: Path | None, payload: dict) -> None:
     """Write a JSON result (the path was checked by :func:`bayesense.outputs.check_json_output`
-    before the work); it records the bayesense version, which also marks the file as bayesense's."""
+    before the work, for the payload's kind); it records the bayesense version, which with the
+    payload's ``"result"`` (its kind) marks the file as bayesense's result of that kind."""
     if path is None:
         return
     from . import __version__
@@ -171,8 +172,9 @@ def viscosity_estimate(
                               "the paper). Simulated runs only."),
     model: Path = typer.Option(None, "--model", help="Sensor model: a folder holding model.safetensors or the file "
                                "itself. Default: the model shipped with the package."),
-    json_out: Path = typer.Option(None, "--json", help="Write the per-step results as JSON to this file (an existing "
-                                  "bayesense JSON result there is replaced; any other file is refused)."),
+    json_out: Path = typer.Option(None, "--json", help="Write the per-step results as JSON to this file (an earlier "
+                                  "estimate's JSON there is replaced; any other file, another kind of bayesense "
+                                  "result too, is refused)."),
     seed: int = typer.Option(None, "--seed", min=0, max=SEED_MAX, help=SEED_HELP + " Simulated runs only (default 0)."),
     time_cap_ms: float = typer.Option(None, "--time-cap-ms", help="Wall-clock cap of the active strategy's action "
                                       "search per step, in ms (> 0; default 500, as the paper). Active strategy only."),
@@ -190,7 +192,13 @@ def viscosity_estimate(
     """One sequential estimation run: prints a live table (step, action, belief mean ± sd)."""
     from .active.optimize import check_time_cap
     from .experiments import viscosity as V
-    from .outputs import check_distinct, check_json_output, check_report_output, report_uses
+    from .outputs import (
+        VISCOSITY_ESTIMATE,
+        check_distinct,
+        check_json_output,
+        check_report_output,
+        report_uses,
+    )
 
     if observations is not None and viscosity is not None:
         raise ConfigError("give either --viscosity (a simulated bottle) or --observations (logged data), not both")
@@ -221,7 +229,7 @@ def viscosity_estimate(
 
             check_frame_rate(rate)
     inputs = [observations, V._resolve(model) if model is not None else V.default_model_path()]
-    json_out = check_json_output(json_out, inputs)
+    json_out = check_json_output(json_out, inputs, kind=VISCOSITY_ESTIMATE)
     report = check_report_output(report, inputs)
     check_distinct({"--json": json_out}, {"--report": (report, report_uses)})
     gp = V.load_sensor_model(model, progress_console=err_console)
@@ -287,12 +295,13 @@ def viscosity_benchmark(
 ):
     """The paper's strategy comparison over the four liquids, the information landscapes and the speed figures."""
     from .experiments import viscosity as V
-    from .outputs import check_report_output, check_results_output
+    from .outputs import VISCOSITY_BENCHMARK, check_report_output, check_results_output
     from .plots import VISCOSITY_FIGURES
     from .progress import progress_bar
 
     inputs = [V._resolve(model) if model is not None else V.default_model_path()]
-    out = check_results_output(out, "viscosity.json", [f"{n}.png" for n in VISCOSITY_FIGURES], inputs)
+    out = check_results_output(out, "viscosity.json", [f"{n}.png" for n in VISCOSITY_FIGURES], inputs,
+                               kind=VISCOSITY_BENCHMARK)
     report = check_report_output(report, inputs)
     gp = V.load_sensor_model(model, progress_console=err_console)
     cfg = V.BenchmarkConfig.quick() if quick else V.BenchmarkConfig()

@@ -165,7 +165,7 @@ def softrobot_export_data(
 
     target = D.check_log_output(out)
     rec, off = D.simulated_log(signal, seed, angle)
-    D.write_log(target, rec)
+    D.write_log(target, rec, source=f"softrobot export-data --signal {signal} --angle {angle} --seed {seed}")
     hidden = f"; hidden offset {off:+g} kPa (not in the file)" if off else ""
     console.print(f"wrote {out}: {len(rec)} rows at {rec.rate_hz:g} Hz, angle = {angle}{hidden}", markup=False, highlight=False)
 
@@ -200,25 +200,25 @@ def softrobot_filter(
     """Estimate the bending angle with the chosen methods: on your log (--data) or on the simulated rig."""
     from .experiments import softrobot as S
     from .outputs import (
+        SOFTROBOT_FILTER,
         check_distinct,
         check_json_output,
-        check_output_file,
         check_report_output,
+        check_table_output,
         check_table_suffix,
         report_uses,
-        table_with_header,
     )
     from .progress import progress_bar
     from .sim.pneunet_data import TEST_OFFSETS, test_signals
 
     methods = _methods(method)
     inputs = [data, pressure_csv, model if model is not None else S.default_model_dir()]
-    json_out = check_json_output(json_out, inputs)
+    json_out = check_json_output(json_out, inputs, kind=SOFTROBOT_FILTER)
     report = check_report_output(report, inputs)
     if csv_out is not None and data is not None:
-        csv_out = check_output_file(check_table_suffix(csv_out, "--csv"), "--csv", table_with_header(
-            lambda n: n[:1] == ["time_s"] and any(c.endswith("_mean_deg") for c in n)), "a per-step estimates table",
-            inputs)
+        csv_out = check_table_output(check_table_suffix(csv_out, "--csv"), "--csv",
+                                     lambda n: n[:1] == ["time_s"] and any(c.endswith("_mean_deg") for c in n),
+                                     "a per-step estimates table", inputs)
     check_distinct({"--json": json_out, "--csv": csv_out}, {"--report": (report, report_uses)})
     if data is not None:
         if pressure_csv is not None:
@@ -285,7 +285,7 @@ def _filter_log(data: Path, rate_cols, angle_col, methods, model, json_out, csv_
     console.print(table)
     _write_json(json_out, payload)
     if csv_out is not None:
-        D.write_columns(csv_out, S.log_filter_columns(res))
+        D.write_columns(csv_out, S.log_filter_columns(res), source="softrobot filter --csv")
         console.print(f"wrote {csv_out}", markup=False, highlight=False)
     if report is not None:
         from .report import softrobot_log_report
@@ -308,12 +308,12 @@ def softrobot_benchmark(
 ):
     """Table I of paper 001: nRMSE of the six estimators on the three tests, latency, coverage, figures."""
     from .experiments import softrobot as S
-    from .outputs import check_report_output, check_results_output
+    from .outputs import SOFTROBOT_BENCHMARK, check_report_output, check_results_output
     from .progress import progress_bar
 
     inputs = [model if model is not None else S.default_model_dir()]
     out = check_results_output(out, "softrobot.json", ["fig8_data.png", "fig10_estimates.png", "fig12_particles.png"],
-                               inputs)
+                               inputs, kind=SOFTROBOT_BENCHMARK)
     report = check_report_output(report, inputs)
     cfg = S.BenchmarkConfig.quick() if quick else S.BenchmarkConfig(seeds=seeds)
     models, where = _load(model)

@@ -23,16 +23,69 @@ from .errors import ModelFileError, OutputPathError
 META_KEY = "bayesense"
 
 
+def write_failure(path, exc: BaseException) -> OutputPathError:
+    """The error for a write to ``path`` that failed with ``exc`` (an OS error: a full disk, a
+    quota, a read-only file system …): ``cannot write PATH: why``. Its ``why`` attribute is the
+    reason alone, so a caller that staged the file elsewhere can name its real destination."""
+    why = getattr(exc, "why", None) or (exc.strerror if isinstance(exc, OSError) and exc.strerror else None)
+    if why is None:
+        why = " ".join(str(exc).split()) or type(exc).__name__
+        for prefix in ("Error while serializing: ", "I/O error: "):  # safetensors' wording
+            why = why.removeprefix(prefix)
+    err = OutputPathError(f"cannot write {path}: {why}")
+    err.why = why
+    return err
+
+
+def is_write_failure(exc: BaseException) -> bool:
+    """An OS error of a write (or :func:`write_failure`'s error), not one of bayesense's refusals."""
+    from .errors import BayesenseError
+
+    return isinstance(exc, OSError) and (not isinstance(exc, BayesenseError) or hasattr(exc, "why"))
+
+
+def make_folders(folder) -> list[Path]:
+    """Create ``folder`` and its missing parents; returns the folders created, deepest first (for
+    :func:`remove_folders` after a failed write). Raises :func:`write_failure`'s error."""
+    created = []
+    p = Path(os.path.abspath(folder))
+    while not (p.exists() or p.is_symlink()) and p != p.parent:
+        created.append(p)
+        p = p.parent
+    made = []
+    for d in reversed(created):
+        try:
+            os.mkdir(d)
+        except FileExistsError:  # made meanwhile by another process: not ours to remove
+            continue
+        except OSError as exc:
+            remove_folders(made[::-1])
+            raise write_failure(d, exc) from exc
+        made.append(d)
+    return made[::-1]
+
+
+def remove_folders(created: list[Path]) -> None:
+    """Remove the folders :func:`make_folders` created, deepest first, as long as they are empty."""
+    for d in created:
+        try:
+            os.rmdir(d)
+        except OSError:
+            break
+
+
 @contextmanager
 def atomic_file(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
     """Yield a temporary path beside ``path``; on success it is renamed onto ``path``.
 
-    On any error the temporary file is removed and ``path`` is left as it was (atomic write). A
+    On any error the temporary file is removed and ``path`` is left as it was (atomic write), and
+    the folders made for it are removed again; an OS error of the write (a full disk, say) becomes
+    :class:`~bayesense.errors.OutputPathError` ``cannot write PATH: why`` (:func:`write_failure`). A
     symbolic link is written through (its target is replaced, the link kept); an existing file
     keeps its permissions, a new one is made 0644. A folder, a device or a pipe at ``path`` is
     refused (:class:`~bayesense.errors.OutputPathError`), never replaced.
     """
-    path = Path(path)
+    shown = path = Path(path)
     if path.is_symlink():
         try:
             os.path.realpath(path, strict=True)
@@ -47,16 +100,29 @@ def atomic_file(path: str | os.PathLike, suffix: str = "") -> Iterator[str]:
             raise OutputPathError(f"{path} is {'a folder' if path.is_dir() else 'not a regular file'}; "
                                   "expected a file path to write")
         mode = stat.S_IMODE(path.stat().st_mode)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=suffix)
-    os.close(fd)
+    created = make_folders(path.parent)
+    tmp = None
+    ok = False
     try:
-        yield tmp
-        os.chmod(tmp, mode)
-        os.replace(tmp, path)
+        try:
+            fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=".tmp-", suffix=suffix)
+            os.close(fd)
+        except OSError as exc:
+            raise write_failure(shown, exc) from exc
+        try:
+            yield tmp
+            os.chmod(tmp, mode)
+            os.replace(tmp, path)
+        except OSError as exc:
+            if not is_write_failure(exc):
+                raise
+            raise write_failure(shown, exc) from exc
+        ok = True
     finally:
-        if os.path.exists(tmp):
+        if tmp is not None and os.path.exists(tmp):
             os.unlink(tmp)
+        if not ok:
+            remove_folders(created)
 
 
 def write_bundle(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta: dict) -> Path:
@@ -89,7 +155,12 @@ def write_bundle(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta
         raise ConfigError(f"the model's metadata cannot be written as JSON ({exc}); it may hold only dicts with "
                           "string keys, lists, strings, numbers, booleans and None") from exc
     with atomic_file(path, suffix=".safetensors") as tmp:
-        save_file(clean, tmp, metadata={META_KEY: text})
+        try:
+            save_file(clean, tmp, metadata={META_KEY: text})
+        except Exception as exc:  # SafetensorError (not an OSError) on a full disk or a failed write
+            if isinstance(exc, OSError):
+                raise
+            raise write_failure(path, exc) from exc
     return path
 
 

@@ -4,12 +4,17 @@ The rules every command that writes follows (the CLI calls these checks first, s
 path fails in a second rather than after a long run):
 
 * **A file** (``--json``, ``--csv``, a data export, a model file) may be new, or an existing regular
-  file that bayesense wrote, recognized by its content (a JSON result holding ``bayesense_version``
-  or the schema of an earlier version's result, a model bundle with bayesense's header, a table
-  with the header bayesense writes, an empty file). A folder, a device or pipe, another program's
-  file, a file of the command's inputs (or inside an input folder), or a link loop is refused. A
+  file that bayesense wrote *of the same kind*, recognized by its content: a JSON result whose
+  ``"result"`` names the writer's kind (:data:`RESULT_KINDS`; a result of an earlier version, without
+  ``"result"``, by its top-level keys), a model bundle with bayesense's header, a table whose first
+  line is bayesense's marker (``# bayesense <version>: <command>``; Parquet: the ``bayesense`` key
+  of the schema metadata) followed by the header that writer writes, an empty file. A result of
+  another kind, a folder, a device or pipe, another program's file (even one in the documented
+  layout), a file of the command's inputs (or inside an input folder), or a link loop is refused. A
   symbolic link is written through: its target is replaced and the link kept. An existing file
-  keeps its permissions (:func:`bayesense.io.atomic_file`).
+  keeps its permissions (:func:`bayesense.io.atomic_file`). A write that fails (a full disk, say)
+  raises :class:`~bayesense.errors.OutputPathError` naming the path, and leaves no partial file
+  and no folder the write created.
 * **A folder** (``--out``, ``--report``) may be new or exist; a file in it that the command would
   write under the same name must be one bayesense wrote, and nothing else in it is touched. Files
   go in through :func:`install` (links written through, modes kept, same file system).
@@ -33,29 +38,71 @@ from .errors import OutputPathError
 
 Predicate = Callable[[Path], bool]
 
-# the top-level keys of the JSON results written before they recorded ``bayesense_version``
-_LEGACY_RESULT_KEYS = (
-    {"strategy", "true_log10_cst", "prior", "seed", "steps"},  # viscosity estimate
-    {"strategies", "steps_to_match", "landscape", "config"},  # viscosity benchmark
-    {"experiment", "methods", "paper", "checks", "config"},  # softrobot benchmark
-    {"experiment", "methods", "seed", "model", "signals"},  # softrobot filter (simulated rig)
-    {"experiment", "mode", "seed", "model", "data", "time_s", "methods"},  # softrobot filter --data
-)
+# The kinds of JSON result bayesense writes: each records its kind as the top-level ``"result"``, and a
+# writer replaces only a result of its own kind.
+VISCOSITY_ESTIMATE = "viscosity estimate"  # viscosity estimate --json (RunResult.to_json)
+VISCOSITY_BENCHMARK = "viscosity benchmark"  # viscosity benchmark --out DIR: viscosity.json
+SOFTROBOT_FILTER = "softrobot filter"  # softrobot filter --json (simulated rig or --data)
+SOFTROBOT_BENCHMARK = "softrobot benchmark"  # softrobot benchmark --out DIR: softrobot.json
+REPORT_CONFIG = "report config"  # a report's config.json (every --report, the demo's report)
+RESULT_KINDS = (VISCOSITY_ESTIMATE, VISCOSITY_BENCHMARK, SOFTROBOT_FILTER, SOFTROBOT_BENCHMARK, REPORT_CONFIG)
+
+# The top-level keys of the JSON results written before they recorded their kind (any one set, all of
+# its keys present, tells the kind). A report's config.json of then is one holding ``bayesense_version``
+# and none of these sets.
+_LEGACY_RESULT_KEYS = {
+    VISCOSITY_ESTIMATE: ({"strategy", "true_log10_cst", "prior", "seed", "steps"},),
+    VISCOSITY_BENCHMARK: ({"strategies", "steps_to_match", "landscape", "config"},),
+    SOFTROBOT_BENCHMARK: ({"experiment", "methods", "paper", "checks", "config"},),
+    SOFTROBOT_FILTER: ({"experiment", "methods", "seed", "model", "signals"},  # the simulated rig
+                       {"experiment", "mode", "seed", "model", "data", "time_s", "methods"}),  # --data
+}
 
 
-def is_bayesense_json(path: Path) -> bool:
-    """An empty file, or a JSON result of bayesense: an object holding ``bayesense_version`` (every
-    result written now), or with all the top-level keys of a result of an earlier version."""
+def json_result_kind(path: Path) -> str | None:
+    """The kind of bayesense JSON result at ``path``: its ``"result"`` (one of :data:`RESULT_KINDS`, or a
+    newer version's), for an older result the kind its top-level keys tell, ``""`` for an empty file;
+    None for anything else (not JSON, not an object, not bayesense's)."""
     try:
         if path.stat().st_size == 0:
-            return True
+            return ""
         with open(path, encoding="utf-8") as f:
             d = json.load(f)
     except (OSError, ValueError):
-        return False
+        return None
     if not isinstance(d, dict):
+        return None
+    if "result" in d:
+        r = d["result"]
+        return r if isinstance(r, str) and r and "bayesense_version" in d else None
+    for kind, sets in _LEGACY_RESULT_KEYS.items():
+        if any(keys <= d.keys() for keys in sets):
+            return kind
+    return REPORT_CONFIG if "bayesense_version" in d else None
+
+
+def describe_json(path: Path) -> str | None:
+    """What an existing JSON file is, for a refusal: "a viscosity benchmark result", … (None: not bayesense's)."""
+    kind = json_result_kind(path)
+    if not kind:
+        return None
+    return "a bayesense report's config.json" if kind == REPORT_CONFIG else f"a bayesense {kind} result"
+
+
+def is_bayesense_json(path: Path, kind: str | None = None) -> bool:
+    """An empty file, or a JSON result of bayesense (:func:`json_result_kind`); with ``kind``, only
+    a result of that kind."""
+    got = json_result_kind(path)
+    if got is None:
         return False
-    return "bayesense_version" in d or any(keys <= d.keys() for keys in _LEGACY_RESULT_KEYS)
+    return got == "" or kind is None or got == kind
+
+
+def json_result(kind: str) -> Predicate:
+    """The test that an existing file may be replaced by a JSON result of ``kind``."""
+    if kind not in RESULT_KINDS:
+        raise ValueError(f"unknown result kind {kind!r}; one of {RESULT_KINDS}")
+    return lambda path: is_bayesense_json(path, kind)
 
 
 def is_bayesense_model(path: Path) -> bool:
@@ -97,27 +144,78 @@ def is_bayesense_png(path: Path) -> bool:
     return head.startswith(b"\x89PNG") and b"Software\x00" + PNG_MARK in head
 
 
+TABLE_MARK = "bayesense"  # a table's marker: CSV first line "# bayesense <version>: <command>"; Parquet metadata key
+
+
+def table_marker(source: str = "") -> str:
+    """The text that marks a table as bayesense's: ``bayesense <version>`` and what wrote it."""
+    from . import __version__
+
+    return f"{TABLE_MARK} {__version__}" + (f": {source}" if source else "")
+
+
+def table_mark(path: Path) -> tuple[str | None, list[str]]:
+    """A table's marker (None without one) and its column names; raises on an unreadable file."""
+    if path.suffix.lower() in (".parquet", ".pq"):
+        import pyarrow.parquet as pq
+
+        schema = pq.read_schema(path)
+        meta = schema.metadata or {}
+        mark = meta.get(TABLE_MARK.encode())
+        return (None if mark is None else mark.decode("utf-8", "replace")), list(schema.names)
+    import csv
+
+    with open(path, encoding="utf-8-sig", newline="") as f:
+        first = f.readline(4096).rstrip("\r\n")
+        if _CSV_MARK.fullmatch(first) is None:
+            return None, next(csv.reader([first]), [])
+        names = next(csv.reader(f), None) or []
+        return first[2:], names
+
+
+_CSV_MARK = re.compile(rf"# {TABLE_MARK} [0-9]+\.[0-9]+[^\s:]*(: .*)?")  # "# bayesense 0.1.0: viscosity export-data"
+
+
 def table_with_header(header_ok: Callable[[list[str]], bool]) -> Predicate:
-    """A CSV whose first line (or a Parquet file whose column names) ``header_ok`` accepts, or an empty file."""
+    """A table bayesense wrote whose column names ``header_ok`` accepts: a CSV whose first line is
+    bayesense's marker (:func:`table_marker`) and whose header follows it, or a Parquet file with the
+    marker in its schema metadata; or an empty file. A table without the marker (another program's,
+    or an export of a version before the marker) is not bayesense's, whatever its header."""
 
     def pred(path: Path) -> bool:
         try:
             if path.stat().st_size == 0:
                 return True
-            if path.suffix.lower() in (".parquet", ".pq"):
-                import pyarrow.parquet as pq
-
-                names = list(pq.read_schema(path).names)
-            else:
-                import csv
-
-                with open(path, encoding="utf-8", newline="") as f:
-                    names = next(csv.reader(f), None) or []
-            return bool(header_ok(names))
+            mark, names = table_mark(path)
+            return mark is not None and bool(header_ok(names))
         except Exception:  # unreadable, foreign or binary: not ours
             return False
 
     return pred
+
+
+def describe_table(path: Path) -> str | None:
+    """Why an existing table is refused, when it is not plainly someone else's file: None, or the
+    note that it has a header bayesense writes but no marker (an export of an earlier version, or
+    a file in the documented layout)."""
+    try:
+        mark, _ = table_mark(path)
+    except Exception:
+        return None
+    return None if mark is None else f"another kind of bayesense table ({mark})"
+
+
+TABLE_HINT = (" (a table bayesense writes starts with a '# bayesense <version>: <command>' line, or holds that in "
+              "its Parquet metadata; without it the file is another program's, or an export of a version before "
+              "the marker)")
+
+
+def check_table_output(path, option: str, header_ok: Callable[[list[str]], bool], what: str,
+                       inputs: Iterable = ()) -> Path:
+    """A table (CSV or Parquet) to be written: new, empty, or one bayesense wrote (its marker) with a
+    header ``header_ok`` accepts (:func:`table_with_header`)."""
+    return check_output_file(path, option, table_with_header(header_ok), what, inputs, describe=describe_table,
+                             hint=TABLE_HINT)
 
 
 def check_table_suffix(path, option: str) -> Path:
@@ -193,7 +291,8 @@ def _probe(folder: Path, option: str, shown) -> None:
         raise OutputPathError(f"{option} {shown}: cannot write into {base} ({why})") from None
 
 
-def check_output_file(path, option: str, ours: Predicate, what: str, inputs: Iterable = ()) -> Path:
+def check_output_file(path, option: str, ours: Predicate, what: str, inputs: Iterable = (),
+                      describe: Callable[[Path], str | None] | None = None, hint: str = "") -> Path:
     """Validate a file to be written; returns the path to write (a link's target for a link).
 
     Args:
@@ -201,6 +300,9 @@ def check_output_file(path, option: str, ours: Predicate, what: str, inputs: Ite
         ours: tells an existing file bayesense wrote (it may then be replaced).
         what: what bayesense writes there, for messages ("a JSON result").
         inputs: the command's input paths, files or folders (never written into).
+        describe: what a refused existing file is, if bayesense wrote it (a result of another
+            kind: "a bayesense viscosity benchmark result"), for the message; None: not bayesense's.
+        hint: added to the message refusing a file that is not bayesense's (how bayesense's are told).
     """
     shown = Path(path)
     if str(path).strip() == "":
@@ -217,17 +319,23 @@ def check_output_file(path, option: str, ours: Predicate, what: str, inputs: Ite
         if not target.is_file():
             raise OutputPathError(f"{option} {shown}: is not a regular file (a device or pipe); give a file path")
         if not ours(target):
-            raise OutputPathError(f"{option} {shown}: exists and is not {what} written by bayesense; refusing to "
-                                  "overwrite it (remove it or give another path)")
+            is_ = describe(target) if describe is not None else None
+            if is_:
+                raise OutputPathError(f"{option} {shown}: exists and is {is_}, not {what}; refusing to replace it "
+                                      f"with {what} (remove it or give another path)")
+            raise OutputPathError(f"{option} {shown}: exists and is not {what} written by bayesense{hint}; refusing "
+                                  "to overwrite it (remove it or give another path)")
     _probe(target.parent if str(target.parent) else Path("."), option, shown)
     return target
 
 
 def check_output_dir(path, option: str, files: dict[str, Predicate] | None = None, inputs: Iterable = (),
-                     probe: bool = True) -> Path:
+                     probe: bool = True, describe: dict[str, tuple[str, Callable[[Path], str | None]]] | None = None
+                     ) -> Path:
     """Validate a folder to be written into; ``files`` maps the names the command writes there to
     the test that an existing file of that name is bayesense's (it may then be replaced). With
-    ``probe`` a file is written and removed there (:func:`_probe`)."""
+    ``probe`` a file is written and removed there (:func:`_probe`). ``describe`` maps a name to
+    (what the command writes there, what a refused file is: see :func:`check_output_file`)."""
     folder = Path(path)
     if str(path).strip() == "":
         raise OutputPathError(f"{option} needs a folder path, got an empty one")
@@ -243,6 +351,11 @@ def check_output_dir(path, option: str, files: dict[str, Predicate] | None = Non
             raise OutputPathError(f"{option} {folder}: would overwrite {name}, an input of this command; "
                                   "give another folder")
         if not f.is_file() or not ours(f):
+            what, desc = (describe or {}).get(name, (None, None))
+            is_ = desc(f) if desc is not None and f.is_file() else None
+            if is_:
+                raise OutputPathError(f"{option} {folder}: holds a {name} that is {is_}, not {what}; refusing to "
+                                      f"replace it with {what} (move it or give another folder)")
             raise OutputPathError(f"{option} {folder}: holds a {name} that bayesense did not write; refusing to "
                                   "overwrite it (move it or give another folder)")
     if probe:
@@ -286,11 +399,15 @@ def install(staged: Path, dest: Path) -> None:
 # ------------------------------------------------------------------------------------------------
 # the command line's outputs
 # ------------------------------------------------------------------------------------------------
-def check_json_output(path, inputs: Iterable = (), option: str = "--json") -> Path | None:
-    """A JSON result file (None passes through)."""
+def check_json_output(path, inputs: Iterable = (), option: str = "--json", *, kind: str) -> Path | None:
+    """A JSON result file of ``kind`` (:data:`RESULT_KINDS`; None passes through): new, empty, or an
+    earlier result of the same kind."""
     if path is None:
         return None
-    return check_output_file(path, option, is_bayesense_json, "a JSON result", inputs)
+    return check_output_file(path, option, json_result(kind), f"a {kind} result", inputs, describe=describe_json)
+
+
+REPORT_DESCRIBE = {"config.json": ("a report's config.json", describe_json)}  # for a refused config.json
 
 
 def check_report_output(path, inputs: Iterable = (), option: str = "--report") -> Path | None:
@@ -299,7 +416,7 @@ def check_report_output(path, inputs: Iterable = (), option: str = "--report") -
         return None
     from .report import report_files_ok
 
-    return check_output_dir(path, option, report_files_ok(), inputs)
+    return check_output_dir(path, option, report_files_ok(), inputs, describe=REPORT_DESCRIBE)
 
 
 def report_uses(name: str) -> bool:
@@ -308,13 +425,15 @@ def report_uses(name: str) -> bool:
 
 
 def check_results_output(path, result_json: str, figures: Iterable[str], inputs: Iterable = (),
-                         option: str = "--out") -> Path:
-    """A benchmark's folder: ``result_json`` (bayesense's, if present) and its figures (bayesense's
-    by their metadata, or, for figures saved before it, beside bayesense's result file)."""
+                         option: str = "--out", *, kind: str) -> Path:
+    """A benchmark's folder: ``result_json`` (bayesense's result of ``kind``, if present) and its figures
+    (bayesense's by their metadata, or, for figures saved before it, beside that result file)."""
     folder = Path(path)
+    ours = json_result(kind)
 
     def fig_ok(f: Path) -> bool:
         j = f.parent / result_json
-        return is_bayesense_png(f) or (j.is_file() and j.stat().st_size > 0 and is_bayesense_json(j))
+        return is_bayesense_png(f) or (j.is_file() and j.stat().st_size > 0 and ours(j))
 
-    return check_output_dir(folder, option, {result_json: is_bayesense_json, **{n: fig_ok for n in figures}}, inputs)
+    return check_output_dir(folder, option, {result_json: ours, **{n: fig_ok for n in figures}}, inputs,
+                            describe={result_json: (f"a {kind} result", describe_json)})

@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 from . import __version__
-from .outputs import REPORT_MARK
+from .outputs import REPORT_CONFIG, REPORT_DESCRIBE, REPORT_MARK
 
 
 def atomic_write_text(path: Path, text: str) -> Path:
@@ -76,10 +76,15 @@ def report_files_ok() -> dict:
     """The files a report writes under fixed names, each with the test that an existing one is
     bayesense's (:func:`bayesense.outputs.check_output_dir`); figures are named per report and
     never replace another program's file (:func:`write_report`)."""
-    from .outputs import is_bayesense_json, is_bayesense_report
+    from .outputs import is_bayesense_report, json_result_kind
 
-    return {"index.html": is_bayesense_report,
-            "config.json": lambda f: is_bayesense_json(f) or is_bayesense_report(f.parent / "index.html")}
+    def config_ok(f: Path) -> bool:  # a report's config (or an empty file); beside a report's index, any
+        kind = json_result_kind(f)  # JSON but a result of another kind (a config of before bayesense_version)
+        if kind in ("", REPORT_CONFIG):
+            return True
+        return kind is None and is_bayesense_report(f.parent / "index.html")
+
+    return {"index.html": is_bayesense_report, "config.json": config_ok}
 
 
 _FIGURE = re.compile(r'src="data:image/png;base64,([A-Za-z0-9+/=]+)"><figcaption>.*? \(file: ([^()<>]+)\)</figcaption>')
@@ -115,17 +120,19 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
     is first written into a temporary folder on the same file system, so a failure there leaves
     ``out_dir`` as it was; the index goes in last.
     """
+    from .io import is_write_failure, make_folders, remove_folders, write_failure
     from .outputs import check_output_dir, install
 
-    out_dir = check_output_dir(out_dir, "report folder", report_files_ok(), probe=False)
+    out_dir = check_output_dir(out_dir, "report folder", report_files_ok(), probe=False, describe=REPORT_DESCRIBE)
     old_figs = _previous_figures(out_dir)
     exists = out_dir.is_dir()
     parent = out_dir.parent if str(out_dir.parent) else Path(".")
-    if not exists:
-        parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(dir=out_dir if exists else parent, prefix=f".tmp-{out_dir.name}-"))
-    os.chmod(stage, 0o755)  # mkdtemp creates 0700; a report is meant to be opened by others
+    created = [] if exists else make_folders(parent)
+    stage = None
+    ok = False
     try:
+        stage = Path(tempfile.mkdtemp(dir=out_dir if exists else parent, prefix=f".tmp-{out_dir.name}-"))
+        os.chmod(stage, 0o755)  # mkdtemp creates 0700; a report is meant to be opened by others
         parts = [f"<h1>{html.escape(title)}</h1>",
                  f"<p>Generated {_dt.datetime.now().isoformat(timespec='seconds')} by bayesense {__version__}.</p>"]
         if summary:
@@ -165,8 +172,8 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
                f"{REPORT_MARK}<title>{html.escape(title)}</title><style>{CSS}</style></head><body>"
                + "\n".join(parts) + "</body></html>")
         (stage / "index.html").write_text(doc, encoding="utf-8")
-        (stage / "config.json").write_text(json.dumps({**config, "bayesense_version": __version__}, indent=2,
-                                                      default=str), encoding="utf-8")
+        (stage / "config.json").write_text(json.dumps({**config, "result": REPORT_CONFIG, "bayesense_version": __version__},
+                                                      indent=2, default=str), encoding="utf-8")
         for f in stage.iterdir():
             os.chmod(f, 0o644)
         if not exists:
@@ -176,9 +183,16 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
                 install(stage / name, out_dir / name)
             for name in set(old_figs) - copied:
                 (out_dir / name).unlink(missing_ok=True)
+        ok = True
+    except OSError as exc:  # a full disk, say: one line naming the report (the folder is as it was)
+        if not is_write_failure(exc):
+            raise
+        raise write_failure(out_dir, exc) from exc
     finally:
-        if stage.exists():
+        if stage is not None and stage.exists():
             shutil.rmtree(stage, ignore_errors=True)
+        if not ok:
+            remove_folders(created)
     return out_dir / "index.html"
 
 

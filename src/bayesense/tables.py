@@ -2,7 +2,9 @@
 
 CSV is read with the standard library (no extra dependency); Parquet needs ``pyarrow`` (the
 ``data`` extra: ``pip install bayesense[data]``). Row numbers in messages are 1-based data rows
-(the header is not counted) together with the file line for CSV.
+(the header is not counted) together with the file line for CSV. Leading CSV lines starting with
+``#`` are comments and skipped: every table bayesense writes starts with one, its marker
+``# bayesense <version>: <command>`` (:func:`write_table`).
 """
 
 from __future__ import annotations
@@ -496,12 +498,17 @@ def _as_cells(a: np.ndarray) -> list:
     return a.astype(np.float64).tolist()
 
 
-def write_table(path, columns: dict[str, np.ndarray]) -> Path:
+def write_table(path, columns: dict[str, np.ndarray], source: str = "") -> Path:
     """Write equal-length columns to CSV or Parquet (by extension), atomically.
 
-    CSV cells are ``repr`` of float64 (round-trips exactly) or integers for integer columns.
+    CSV cells are ``repr`` of float64 (round-trips exactly) or integers for integer columns. The
+    file carries bayesense's marker (:func:`bayesense.outputs.table_marker`, ``source`` naming what
+    wrote it), by which a later export may replace it and nothing else: a CSV's first line is the
+    comment ``# bayesense <version>: <source>`` (:func:`read_table` skips leading ``#`` lines; pandas:
+    ``pd.read_csv(path, comment="#")``), a Parquet file's schema metadata holds it under ``bayesense``.
     """
     from .io import atomic_file
+    from .outputs import TABLE_MARK, table_marker
 
     path = Path(path)
     names = list(columns)
@@ -516,22 +523,27 @@ def write_table(path, columns: dict[str, np.ndarray]) -> Path:
             import pyarrow.parquet as pq
         except ImportError as exc:
             raise DataFileError(f"{path}: writing Parquet needs pyarrow (pip install 'bayesense[data]')") from exc
+    mark = table_marker(source)
+    if any(c in mark for c in '\n\r"'):  # one comment line, which a CSV reader never takes for a quoted field
+        raise ConfigError(f"a table's source must be one line without double quotes, got {source!r}")
     with atomic_file(path, suffix=path.suffix) as tmp:
         if parquet:
-            pq.write_table(pa.table({k: a for k, a in zip(names, arrs, strict=True)}), tmp)
+            tab = pa.table({k: a for k, a in zip(names, arrs, strict=True)})
+            pq.write_table(tab.replace_schema_metadata({**(tab.schema.metadata or {}), TABLE_MARK: mark}), tmp)
         else:
             with open(tmp, "w", encoding="utf-8", newline="") as f:
+                f.write(f"# {mark}\n")
                 csv.writer(f, lineterminator="\n").writerow(names)  # quotes names holding commas or quotes
                 for row in zip(*(_as_cells(a) for a in arrs), strict=True):
                     f.write(",".join(map(repr, row)) + "\n")
     return path
 
 
-def write_csv(path, columns: dict[str, np.ndarray]) -> Path:
-    """Write equal-length columns to a CSV (atomic); see :func:`write_table`."""
+def write_csv(path, columns: dict[str, np.ndarray], source: str = "") -> Path:
+    """Write equal-length columns to a CSV (atomic, with bayesense's marker line); see :func:`write_table`."""
     if Path(path).suffix.lower() in (".parquet", ".pq"):
         raise DataFileError(f"{path}: write_csv writes CSV; use write_table for Parquet")
-    return write_table(path, columns)
+    return write_table(path, columns, source=source)
 
 
 def viscosity_training_columns(data, *, raw: bool = False, frame_times=None) -> dict[str, np.ndarray]:
@@ -573,19 +585,18 @@ def _is_viscosity_training_header(names: list[str]) -> bool:
 def check_viscosity_export(out, n_points, raw: bool = False) -> Path:
     """Validate ``export-data``'s options before any recording: returns the path to write.
 
-    The file must end in .csv or .parquet, and may replace only an earlier export (a table with a
-    viscosity training header), never another file (:mod:`bayesense.outputs`).
+    The file must end in .csv or .parquet, and may replace only an earlier export (a table with
+    bayesense's marker and a viscosity training header), never another file (:mod:`bayesense.outputs`).
     """
     from .experiments.viscosity import check_points
-    from .outputs import check_output_file, check_table_suffix, table_with_header
+    from .outputs import check_table_output, check_table_suffix
 
     out = Path(out)
     if out.is_dir():
         raise ConfigError(f"--out {out} is a folder; give a file name ending in .csv or .parquet")
     check_table_suffix(out, "--out")
     check_points(n_points)
-    return check_output_file(out, "--out", table_with_header(_is_viscosity_training_header),
-                             "a training-data export")
+    return check_table_output(out, "--out", _is_viscosity_training_header, "a training-data export")
 
 
 def export_viscosity_training_data(out, *, n_points: int = 5070, seed: int = 0, raw: bool = False,
@@ -603,4 +614,5 @@ def export_viscosity_training_data(out, *, n_points: int = 5070, seed: int = 0, 
     out = check_viscosity_export(out, n_points, raw)
     rig = BottleRig()
     data = collect_training_data(n_points=n_points, seed=seed, progress=progress, rig=rig, keep_texels=raw)
-    return write_table(out, viscosity_training_columns(data, raw=raw, frame_times=rig.frame_times()))
+    return write_table(out, viscosity_training_columns(data, raw=raw, frame_times=rig.frame_times()),
+                       source=f"viscosity export-data{' --raw' if raw else ''} --points {n_points} --seed {seed}")

@@ -89,6 +89,7 @@ from ..models.baselines import (
     save_rnn,
 )
 from ..models.cvae import CVAE, fit_cvae, load_cvae, save_cvae
+from ..outputs import SOFTROBOT_BENCHMARK, SOFTROBOT_FILTER
 from ..sim.pneunet import P_MAX_KPA, P_MIN_KPA, run
 from ..sim.pneunet_data import TEST_DURATION_S, TEST_OFFSETS, nrmse, test_signals
 from .softrobot_data import Record, TrainingData, simulated_training_data
@@ -689,6 +690,7 @@ def save_models(models: SoftRobotModels, out_dir) -> Path:
     import shutil
     import tempfile
 
+    from ..io import is_write_failure, make_folders, remove_folders, write_failure
     from ..outputs import install
 
     _check_models(models)
@@ -696,10 +698,11 @@ def save_models(models: SoftRobotModels, out_dir) -> Path:
     out = check_models_output(out_dir, option="model folder")
     exists = out.is_dir()
     parent = out.parent if str(out.parent) else Path(".")
-    if not exists:
-        parent.mkdir(parents=True, exist_ok=True)
-    stage = Path(tempfile.mkdtemp(dir=out if exists else parent, prefix=f".tmp-{out.name}-"))
+    created = [] if exists else make_folders(parent)
+    stage = None
+    ok = False
     try:
+        stage = Path(tempfile.mkdtemp(dir=out if exists else parent, prefix=f".tmp-{out.name}-"))
         os.chmod(stage, 0o755)  # mkdtemp creates 0700; model folders are meant to be shared
         save(models.actuator_gp, stage / _FILES["actuator_gp"])
         save(models.sensor_gp, stage / _FILES["sensor_gp"])
@@ -720,9 +723,16 @@ def save_models(models: SoftRobotModels, out_dir) -> Path:
         else:
             for name in [*_FILES.values(), MANIFEST]:
                 install(stage / name, out / name)
+        ok = True
+    except OSError as exc:  # a full disk, say: one line naming the model folder
+        if not is_write_failure(exc):
+            raise
+        raise write_failure(out, exc) from exc
     finally:
-        if stage.exists():
+        if stage is not None and stage.exists():
             shutil.rmtree(stage, ignore_errors=True)
+        if not ok:
+            remove_folders(created)
     return out
 
 
@@ -1328,7 +1338,7 @@ def log_filter_payload(res: LogFilterResult, model: str, columns: dict | None = 
     for m, e in res.estimates.items():
         methods[m] = dict(res.metrics[m], mean_deg=[float(v) for v in e.mean],
                           var_deg2=None if e.var is None else [float(v) for v in e.var])
-    return {"experiment": EXPERIMENT, "mode": "log", "seed": res.seed, "model": model,
+    return {"result": SOFTROBOT_FILTER, "experiment": EXPERIMENT, "mode": "log", "seed": res.seed, "model": model,
             "data": {"path": None if rec.path is None else str(rec.path), "rows": len(rec), "rate_hz": rec.rate_hz,
                      "columns": columns, "reference": None if rec.camera_deg is None else "angle column"},
             "time_s": [float(t) for t in rec.time_s], "methods": methods}
@@ -1363,7 +1373,7 @@ def filter_payload(ev: dict, signals: dict, seed: int, model: str) -> dict:
                   "coverage_95": float(np.mean(covs)) if covs else None,
                   "per_signal": {s: {"nrmse_pct": r.nrmse_pct, "coverage_95": r.coverage_95,
                                      "step_ms_median": r.step_ms_median} for s, r in rows.items()}}
-    return {"experiment": EXPERIMENT, "methods": out, "seed": int(seed), "model": model,
+    return {"result": SOFTROBOT_FILTER, "experiment": EXPERIMENT, "methods": out, "seed": int(seed), "model": model,
             "signals": {k: {"samples": int(np.asarray(v[0]).size), "offset_kpa": float(v[1])}
                         for k, v in signals.items()}}
 
@@ -1497,6 +1507,7 @@ def run_benchmark(models: SoftRobotModels, cfg: BenchmarkConfig | None = None, s
     if "vai-pf" in summary:
         checks["vai-pf_step_ms_le_2"] = bool(summary["vai-pf"]["step_ms_median"] <= 2.0)
     result = {
+        "result": SOFTROBOT_BENCHMARK,
         "experiment": EXPERIMENT,
         "bayesense_version": __version__,
         "methods": summary,
@@ -1513,6 +1524,23 @@ def run_benchmark(models: SoftRobotModels, cfg: BenchmarkConfig | None = None, s
         "seconds": None,
         "figures": {},
     }
+    created = []
+    if out_dir is not None:
+        from ..io import make_folders
+
+        created = make_folders(out_dir)  # removed again if nothing could be written into it
+    try:
+        _write_benchmark(result, cfg, out_dir, signals, ev, names, models, seed, t0)
+    except BaseException:
+        from ..io import remove_folders
+
+        remove_folders(created)
+        raise
+    return result
+
+
+def _write_benchmark(result, cfg, out_dir, signals, ev, names, models, seed, t0) -> None:
+    """The benchmark's figures and softrobot.json into ``out_dir`` (none without it)."""
     if cfg.figures and out_dir is not None:
         from .. import plots_softrobot as P
 
@@ -1526,7 +1554,6 @@ def run_benchmark(models: SoftRobotModels, cfg: BenchmarkConfig | None = None, s
         from ..report import atomic_write_text
 
         atomic_write_text(Path(out_dir) / "softrobot.json", json.dumps(result, indent=2))
-    return result
 
 
 def format_table(result: dict) -> str:

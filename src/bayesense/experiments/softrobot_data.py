@@ -339,35 +339,36 @@ def check_sensor_column(record: Record, domain, column: str = "sensor_v") -> Non
 def check_log_output(path, option: str = "--out") -> Path:
     """Validate where :func:`write_log` will write (before simulating): .csv or .parquet, new or an
     earlier log export (a time, pressure and sensor header), never another file."""
-    from ..outputs import check_output_file, check_table_suffix, table_with_header
+    from ..outputs import check_table_output, check_table_suffix
 
     path = check_table_suffix(path, option)
     d = LogColumns()
     heads = ([d.time, d.pressure, d.sensor], [d.time, d.pressure, d.sensor, d.angle])
-    return check_output_file(path, option, table_with_header(lambda n: n in heads), "a log export")
+    return check_table_output(path, option, lambda n: n in heads, "a log export")
 
 
-def write_log(path, record: Record, columns: LogColumns | None = None) -> Path:
+def write_log(path, record: Record, columns: LogColumns | None = None, source: str = "") -> Path:
     """Write a record as a log :func:`read_log` reads back bit for bit (CSV: shortest round-trip
     ``repr`` of every float; Parquet: float64 columns). Atomic: a temporary file renamed into place.
 
     Columns: time (``i * dt_s``), pressure, sensor and, when the record has them, the angle labels.
+    The file carries bayesense's marker (:func:`bayesense.tables.write_table`; ``source``: what wrote it).
     """
     cols = columns or LogColumns()
     data = {cols.time: record.time_s, cols.pressure: record.pressure_kpa, cols.sensor: record.sensor_v}
     if record.camera_deg is not None:
         data[cols.angle] = record.camera_deg
-    return write_columns(path, data)
+    return write_columns(path, data, source=source)
 
 
-def write_columns(path, data: dict[str, np.ndarray]) -> Path:
+def write_columns(path, data: dict[str, np.ndarray], source: str = "") -> Path:
     """Equal-length float64 columns to a .csv or .parquet file, atomically (:func:`bayesense.tables.write_table`)."""
     from ..tables import write_table
 
     path = Path(path)
     if path.suffix.lower() not in (".csv", ".txt", ".parquet", ".pq"):
         raise ConfigError(f"{path}: write a .csv or a .parquet file (got {path.suffix or 'no extension'!r})")
-    return write_table(path, {k: np.asarray(v, dtype=np.float64) for k, v in data.items()})
+    return write_table(path, {k: np.asarray(v, dtype=np.float64) for k, v in data.items()}, source=source)
 
 
 def require_rate_match(record: Record, model_rate_hz: float) -> None:

@@ -697,7 +697,10 @@ class RunResult:
     def to_json(self) -> dict:
         keys = ("step", "frequency_hz", "angle_deg", "mean", "variance", "select_ms", "update_ms",
                 "prepare_ms", "predicted_mi", "log_likelihood")
+        from ..outputs import VISCOSITY_ESTIMATE
+
         return {
+            "result": VISCOSITY_ESTIMATE,
             "strategy": self.strategy,
             "true_log10_cst": self.true_log10_cst,
             "density_kg_m3": self.density_kg_m3,
@@ -1322,7 +1325,10 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
         speed["botorch_ms_median"] = float(np.median([r["botorch_ms"] for r in opt_rows]))
         speed["botorch_ratio_median"] = float(np.median([r["botorch_ratio"] for r in opt_rows]))
         speed["botorch_ratio_min"] = float(min(r["botorch_ratio"] for r in opt_rows))
+    from ..outputs import VISCOSITY_BENCHMARK
+
     result = {
+        "result": VISCOSITY_BENCHMARK,
         "config": {**asdict(cfg), "seed": seed},
         "model": {k: gp.meta.get(k) for k in ("kind", "num_train", "num_valid", "validation", "seed")},
         "strategies": strategies,
@@ -1339,13 +1345,18 @@ def run_benchmark(gp: GP, cfg: BenchmarkConfig | None = None, seed: int = 0, out
     if out_dir is not None:
         import json
 
+        from ..io import make_folders, remove_folders
         from ..plots import viscosity_figures
         from ..report import atomic_write_text
 
         out = Path(out_dir)
-        out.mkdir(parents=True, exist_ok=True)
-        result["figures"] = viscosity_figures(gp, runs, figure_run, land_arrays, out, sweep=sweep, land=land)
-        atomic_write_text(out / "viscosity.json", json.dumps(result, indent=2))
+        created = make_folders(out)
+        try:
+            result["figures"] = viscosity_figures(gp, runs, figure_run, land_arrays, out, sweep=sweep, land=land)
+            atomic_write_text(out / "viscosity.json", json.dumps(result, indent=2))
+        except BaseException:
+            remove_folders(created)  # only a folder it made that is still empty
+            raise
     return result
 
 
