@@ -791,7 +791,7 @@ def test_estimate_observations_rows_must_sum_to_1(capsys, model_dir, tmp_path):
     assert rc == 0, err
     bad = _write_features(tmp_path / "o_sum.csv", np.full((5, 11), 0.5))
     rc, out, err = run(capsys, "viscosity", "estimate", "--observations", str(bad), "--model", str(model_dir))
-    assert_one_error_line(rc, err, "row 1 (line 2) columns y0..y10 sum to 5.5", "each row sums to 1")
+    assert_one_error_line(rc, err, "row 1 (line 3) columns y0..y10 sum to 5.5", "each row sums to 1")  # line 1: the marker, line 2: the header
     assert "step" not in out
     y3 = y.copy()
     y3[2] *= 1.01  # only row 3 off, by 1 %
@@ -808,7 +808,7 @@ def test_train_data_rows_must_sum_to_1(capsys, tmp_path, monkeypatch):
     y[7] *= 2
     f = _write_features(tmp_path / "d.csv", y, theta=np.repeat([0.0, 2.0, 3.0], 10), rng=rng)
     rc, _, err = run(capsys, "viscosity", "train", "--data", str(f), "--out", str(tmp_path / "m"))
-    assert_one_error_line(rc, err, "row 8 (line 9) columns y0..y10 sum to 2")
+    assert_one_error_line(rc, err, "row 8 (line 10) columns y0..y10 sum to 2")
     assert not (tmp_path / "m").exists()
 
 
