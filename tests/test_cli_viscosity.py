@@ -797,7 +797,7 @@ def test_estimate_observations_rows_must_sum_to_1(capsys, model_dir, tmp_path):
     y3[2] *= 1.01  # only row 3 off, by 1 %
     rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(_write_features(tmp_path / "o3.csv", y3)),
                      "--model", str(model_dir))
-    assert_one_error_line(rc, err, "row 3 (line 4) columns y0..y10 sum to 1.01")
+    assert_one_error_line(rc, err, "row 3 (line 5) columns y0..y10 sum to 1.01")
 
 
 def test_train_data_rows_must_sum_to_1(capsys, tmp_path, monkeypatch):
