@@ -26,8 +26,11 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from bayesense.errors import BayesenseError
+import bayesense
+from bayesense.errors import BayesenseError, ConfigError
 from bayesense.experiments import viscosity as V
+from bayesense.io import atomic_file
+from bayesense.outputs import check_output_file
 from bayesense.sim.bottle import TRAINING_LIQUIDS
 
 VISCOSITIES = (2, 5, 15, 30, 60, 250, 600, 1, 120, 1200)
@@ -56,19 +59,43 @@ def main() -> None:
     a = ap.parse_args()
     try:
         run(a)
-    except (BayesenseError, ValueError) as exc:  # bad options: one line, as the command line's
+    except BayesenseError as exc:  # bad options: one line, as the command line's
         raise SystemExit(f"error: {exc}") from None
 
 
+RESULT = "viscosity unseen"  # this script's JSON, the only file its --out replaces
+
+
+def _ours(path: Path) -> bool:
+    """Empty, or this script's JSON: its "result", or (written before it had one) strategies only,
+    each with its runs and coverage."""
+    try:
+        if path.stat().st_size == 0:
+            return True
+        d = json.loads(path.read_text())
+        return d.get("result") == RESULT or (bool(d) and all(
+            isinstance(v, dict) and {"runs", "coverage_95", "mse_final"} <= v.keys() for v in d.values()))
+    except (OSError, ValueError, AttributeError):
+        return False
+
+
+def _numbers(text: str, kind, option: str) -> list:
+    try:
+        return [kind(v) for v in text.split(",")]
+    except ValueError:
+        raise ConfigError(f"{option} must be comma-separated {kind.__name__}s, got {text!r}") from None
+
+
 def run(a) -> None:
-    seeds = [int(s) for s in a.seeds.split(",")]
-    viscosities = [float(v) for v in a.viscosities.split(",")]
+    seeds = _numbers(a.seeds, int, "--seeds")
+    viscosities = _numbers(a.viscosities, float, "--viscosities")
     for strat in a.strategies.split(","):  # every option checked before the first run
         for c in viscosities:
             V.check_run_options(c, strat, a.steps)
+    out = check_output_file(a.out, "--out", _ours, f"a {RESULT} result (this script's JSON)")
     torch.set_num_threads(1)
     gp = V.load_sensor_model(a.model)
-    result = {}
+    result = {"result": RESULT, "bayesense_version": bayesense.__version__}
     for strat in a.strategies.split(","):
         rows = []
         t0 = time.time()
@@ -87,8 +114,8 @@ def run(a) -> None:
         for c in viscosities:
             sel = [r for r in rows if r["viscosity_cst"] == c]
             print(f"   {c:6g} cSt  errors {[round(r['error'], 2) for r in sel]}  sd {[round(r['sd'], 2) for r in sel]}")
-    Path(a.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(a.out).write_text(json.dumps(result, indent=2))
+    with atomic_file(out, suffix=".json") as tmp:
+        Path(tmp).write_text(json.dumps(result, indent=2))
     print(f"wrote {a.out}")
 
 

@@ -356,17 +356,23 @@ def test_3_model_observation_applies_the_feature_table_rule(gp, feats):
         V.model_observation(gp, edge, x)
 
 
-def test_3_features_must_sum_to_1_within_1e_3(gp, feats):
-    """Each value in [0, 1] is not enough: a row of band powers sums to 1 (within BAND_SUM_TOL = 1e-3,
-    so values written with 4 decimals pass). The estimator refuses the rest and keeps its belief."""
+def test_3_features_must_sum_to_1_within_6e_3(gp, feats):
+    """Each value in [0, 1] is not enough: a row of band powers sums to 1 (within BAND_SUM_TOL = 6e-3,
+    so values written with 3 decimals pass: 11 roundings of at most 5e-4). The estimator refuses the
+    rest and keeps its belief."""
+    from bayesense.tables import BAND_SUM_TOL
+
+    assert BAND_SUM_TOL == 6e-3 and 11 * 0.5e-3 < BAND_SUM_TOL
     x = ACTIONS[1]
     with pytest.raises(OutOfDomainError, match="sums to 5.5"):
         V.model_observation(gp, np.full(11, 0.5), x)
     rows = np.vstack([feats[1], feats[1] * 1.01])
     with pytest.raises(OutOfDomainError, match="observation row 2 sums to 1.01"):
         V.model_observation(gp, rows, np.array([x, x]))
-    assert abs(np.round(feats[1], 4).sum() - 1) < 1e-3
-    assert torch.isfinite(V.model_observation(gp, np.round(feats[1], 4), x)).all()
+    for y in (np.round(feats[1], 3), np.round(feats[1], 4), feats[1] * (1 + 5.5e-3), feats[1] * (1 - 5.5e-3)):
+        assert torch.isfinite(V.model_observation(gp, y, x)).all()
+    with pytest.raises(OutOfDomainError, match="sums to 1.007"):
+        V.model_observation(gp, feats[1] * 1.007, x)
     est = ViscosityEstimator(gp, strategy="random")
     with pytest.raises(OutOfDomainError, match="sums to"):
         est.update(x, feats[1] * 0.9)

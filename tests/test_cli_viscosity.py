@@ -715,14 +715,17 @@ def _band_rows(n, rng):
     return y / y.sum(1, keepdims=True)
 
 
-def _write_features(path, y, theta=None, actions=None, rng=None):
-    """A feature-form file: log10_cst (if given), frequency_hz, angle_deg, y0..y10."""
+def _write_features(path, y, theta=None, actions=None, rng=None, cst=None):
+    """A feature-form file: log10_cst (if given; or viscosity_cst from ``cst``), frequency_hz,
+    angle_deg, y0..y10."""
     from bayesense.tables import write_csv
 
     rng = rng or np.random.default_rng(0)
     n = y.shape[0]
     a = actions if actions is not None else np.column_stack([rng.uniform(0.3, 1.1, n), rng.uniform(-25, 25, n)])
     cols = {} if theta is None else {"log10_cst": np.asarray(theta, dtype=float)}
+    if cst is not None:
+        cols["viscosity_cst"] = np.asarray(cst, dtype=float)
     cols.update({"frequency_hz": a[:, 0], "angle_deg": a[:, 1], **{f"y{k}": y[:, k] for k in range(11)}})
     return write_csv(path, cols)
 
@@ -783,12 +786,13 @@ def test_estimate_refuses_a_density_too_high_for_the_slosh_model(capsys, model_d
 
 def test_estimate_observations_rows_must_sum_to_1(capsys, model_dir, tmp_path):
     """C: rows of y0..y10 that are each in [0, 1] but do not sum to 1 are refused, naming the row; values
-    written with 4 decimals (sum off by < 1e-3) are accepted."""
+    written with 3 decimals (sum off by up to 5.5e-3) are accepted."""
     rng = np.random.default_rng(1)
     y = _band_rows(5, rng)
-    ok = _write_features(tmp_path / "ok4.csv", np.round(y, 4))
-    rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(ok), "--model", str(model_dir))
-    assert rc == 0, err
+    for d in (3, 4):
+        ok = _write_features(tmp_path / f"ok{d}.csv", np.round(y, d))
+        rc, _, err = run(capsys, "viscosity", "estimate", "--observations", str(ok), "--model", str(model_dir))
+        assert rc == 0, err
     bad = _write_features(tmp_path / "o_sum.csv", np.full((5, 11), 0.5))
     rc, out, err = run(capsys, "viscosity", "estimate", "--observations", str(bad), "--model", str(model_dir))
     assert_one_error_line(rc, err, "row 1 (line 3) columns y0..y10 sum to 5.5", "each row sums to 1")  # line 1: the marker, line 2: the header
@@ -817,6 +821,7 @@ def test_train_data_rows_must_sum_to_1(capsys, tmp_path, monkeypatch):
     ("allsame", "needs recordings of at least 2 distinct viscosities (log10_cst), got 1"),
     ("constaction", "needs at least 2 distinct actions (frequency_hz, angle_deg), got 1"),
     ("consty", "the features do not vary over the rows"),
+    ("constcst", "2 distinct viscosities (viscosity_cst), got 1 (every row has viscosity_cst = 120)"),
 ])
 def test_train_refuses_data_that_cannot_identify_viscosity(capsys, tmp_path, monkeypatch, defect, needle):
     """D: refused before fitting, in the library's training entry, and an existing model in --out is
@@ -834,7 +839,8 @@ def test_train_refuses_data_that_cannot_identify_viscosity(capsys, tmp_path, mon
         acts = np.tile([0.5, 0.0], (n, 1))
     if defect == "consty":
         y = np.tile(y[:1], (n, 1))
-    f = _write_features(tmp_path / f"d_{defect}.csv", y, theta=theta, actions=acts)
+    f = (_write_features(tmp_path / f"d_{defect}.csv", y, actions=acts, cst=np.full(n, 120.0)) if defect == "constcst"
+         else _write_features(tmp_path / f"d_{defect}.csv", y, theta=theta, actions=acts))
     out = tmp_path / "m"
     V.save_sensor_model(viscosity_gp(), out)
     before = (out / "model.safetensors").read_bytes()

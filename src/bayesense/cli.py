@@ -97,7 +97,7 @@ def viscosity_train(
                              "'vfe' (Titsias), or 'auto' = fit both and keep the one with the lower "
                              "validation NLL."),
     points: int = typer.Option(5070, "--points", help="Training recordings to collect on the simulated rig: "
-                               "30 … 100000, a multiple of 3 (the three training liquids get equal shares; paper: "
+                               "30 … 99999, a multiple of 3 (the three training liquids get equal shares; paper: "
                                "5070). Not with --data."),
     data: Path = typer.Option(None, "--data", help="Train from your own table (CSV/Parquet) instead of the "
                               "simulated rig; see README 'Your own data'."),
@@ -174,7 +174,7 @@ def viscosity_export_data(
     out: Path = typer.Option(..., "--out", help="File to write (.csv, or .parquet with the 'data' extra)."),
     raw: bool = typer.Option(False, "--raw", metavar="", help="Write the raw form (one row per frame, texel0..texel53) instead "
                              "of the feature form (one row per recording, y0..y10)."),
-    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig: 30 … 100000, a "
+    points: int = typer.Option(5070, "--points", help="Training recordings to collect on the rig: 30 … 99999, a "
                                "multiple of 3 (the three training liquids get equal shares; paper: 5070)."),
     seed: int = seed_option(),
 ):

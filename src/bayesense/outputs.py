@@ -195,9 +195,9 @@ def table_with_header(header_ok: Callable[[list[str]], bool]) -> Predicate:
 
 
 def describe_table(path: Path) -> str | None:
-    """Why an existing table is refused, when it is not plainly someone else's file: None, or the
-    note that it has a header bayesense writes but no marker (an export of an earlier version, or
-    a file in the documented layout)."""
+    """What an existing table is, when it is bayesense's but of another kind (its marker names the
+    command that wrote it); None otherwise (no marker: someone else's file, one in the documented
+    layout, or an export from before the marker)."""
     try:
         mark, _ = table_mark(path)
     except Exception:

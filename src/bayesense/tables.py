@@ -211,6 +211,8 @@ class ViscositySamples:
         form: "features" or "raw".
         rate_hz: frame rate used for the raw form (None for the feature form).
         first_row: (N,) 0-based data row where each sample starts.
+        theta_col: the column θ came from (``viscosity_cst``, in cSt, when it stood in for
+            ``log10_cst``), for messages; None for an observation log.
     """
 
     theta: np.ndarray | None
@@ -220,6 +222,7 @@ class ViscositySamples:
     form: str
     rate_hz: float | None
     first_row: np.ndarray
+    theta_col: str | None = None
 
 
 def _action_names(action_cols: str) -> list[str]:
@@ -395,7 +398,8 @@ def _read_raw(table: Table, *, theta_col, acols, texel_prefix, sample_col, group
             why = re.sub(r"^recording\(s\) \[0\] have ", "", str(exc))  # the message names the sample instead
             raise DataFileError(f"{path}: sample {ids[a]!r} ({table.where(int(a))} to {table.where(int(b - 1))}), "
                                 f"columns {tcols[0]}..{tcols[-1]}: {why}") from None
-    return ViscositySamples(theta, act_rows[starts], feats, groups, "raw", rate_hz, starts)
+    return ViscositySamples(theta, act_rows[starts], feats, groups, "raw", rate_hz, starts,
+                            None if theta_col is None else _theta_name(table, theta_col))
 
 
 def read_viscosity_samples(path, *, theta_col: str | None = "log10_cst", action_cols: str = DEFAULT_ACTION_COLS,
@@ -441,10 +445,13 @@ def read_viscosity_samples(path, *, theta_col: str | None = "log10_cst", action_
     feats = _numeric_block(table, fcols)
     _check_band_powers(table, feats, fcols)
     groups = _codes(_text_column(table, group_col)) if group_col and group_col in table.columns else None
-    return ViscositySamples(theta, actions, feats, groups, "features", None, np.arange(table.num_rows))
+    return ViscositySamples(theta, actions, feats, groups, "features", None, np.arange(table.num_rows),
+                            None if theta_col is None else _theta_name(table, theta_col))
 
 
-BAND_SUM_TOL = 1e-3  # |row sum - 1| allowed: values written with a few decimals (11 × 0.5e-4 rounding < 1e-3)
+# |row sum - 1| allowed: the 11 values written with 3 decimals or more (rounded to 3, they are off by
+# at most 11 × 5e-4 = 5.5e-3 in sum; bayesense writes full precision)
+BAND_SUM_TOL = 6e-3
 
 
 def _check_band_powers(table: Table, feats: np.ndarray, names: list[str]) -> None:

@@ -40,6 +40,7 @@ from ..features.tactile import FEATURE_LOG_FLOOR, N_FEATURES
 from ..filters import ExactMoments, GPConditional, StateSpaceModel, update
 from ..gaussian import Gaussian
 from ..models import GP, GPHyper, fit_gp, grid_inducing, load, save
+from ..tables import BAND_SUM_TOL  # a row of features sums to 1 within it, in a file as in the API
 from .viscosity_noise import (
     NoiseWhitening,
     RunBelief,
@@ -168,7 +169,7 @@ def train_sensor_model(
         s = read_viscosity_training(data, **opts)
         theta, actions, feats, groups = s.theta, s.actions, s.features, s.groups
         source = str(data)
-        check_training_set(theta, actions, feats, where=source, theta_col=opts.get("theta_col") or "log10_cst",
+        check_training_set(theta, actions, feats, where=source, theta_col=s.theta_col or "log10_cst",
                            action_cols=opts.get("action_cols") or "frequency_hz,angle_deg")
     else:
         check_points(n_points)
@@ -267,8 +268,9 @@ def check_training_set(theta, actions, features, *, where: str = "the training d
     """
     th = np.unique(np.asarray(theta, dtype=np.float64))
     if th.size < 2:
+        value = 10 ** float(th[0]) if theta_col == "viscosity_cst" else float(th[0])  # θ is log10 cSt
         raise InsufficientDataError(f"{where}: training needs recordings of at least 2 distinct viscosities "
-                                    f"({theta_col}), got {th.size} (every row has {theta_col} = {float(th[0]):g}); "
+                                    f"({theta_col}), got {th.size} (every row has {theta_col} = {value:g}); "
                                     "the model learns how the features change with the viscosity")
     a = np.unique(np.asarray(actions, dtype=np.float64), axis=0)
     if a.shape[0] < 2:
@@ -357,7 +359,6 @@ def _discrepancy(gp: GP, X: torch.Tensor, Y: torch.Tensor, groups, seed: int, no
 
 
 BAND_POWER_TOL = 1e-9  # the rule of a feature table (bayesense.tables): each value in [0, 1 + 1e-9]
-BAND_SUM_TOL = 1e-3  # and each row's sum within 1e-3 of 1 (bayesense.tables.BAND_SUM_TOL)
 
 
 def _numeric(v, name: str) -> np.ndarray:

@@ -668,7 +668,7 @@ def _check_fits(liquids: Sequence[Liquid], cfg: BottleRigConfig) -> None:
     if bad.size:
         liq = liquids[int(bad[0])]
         raise OutOfDomainError(
-            f"{_liquid_label(liq)}: {cfg.liquid_mass_kg:g} kg fills "
+            f"{_liquid_label(liq)}: {cfg.liquid_mass_kg * 1e3:g} g fills "
             f"{h[bad[0]] * 1e3:.4g} mm of the {cfg.bottle_height_m * 1e3:g} mm bottle; the contents must fit "
             f"({span})")
     h_min = MIN_FILL_RADIUS_RATIO * cfg.radius_m
@@ -676,7 +676,7 @@ def _check_fits(liquids: Sequence[Liquid], cfg: BottleRigConfig) -> None:
     if bad.size:
         liq = liquids[int(bad[0])]
         raise OutOfDomainError(
-            f"{_liquid_label(liq)}: {cfg.liquid_mass_kg:g} kg fills only {h[bad[0]] * 1e3:.4g} mm of the "
+            f"{_liquid_label(liq)}: {cfg.liquid_mass_kg * 1e3:g} g fills only {h[bad[0]] * 1e3:.4g} mm of the "
             f"{cfg.radius_m * 1e3:g} mm-radius bottle, shallower than {MIN_FILL_RADIUS_RATIO:g} × radius = "
             f"{h_min * 1e3:.4g} mm, the shallowest fill its one-mode linear slosh model is meant for ({span})")
 
