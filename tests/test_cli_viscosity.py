@@ -928,3 +928,27 @@ def test_demo_help_says_what_viscosity_does_and_a_training_liquid_is_accepted(ca
     rc, _, err = run(capsys, "demo", "--viscosity", "120", "--report", str(tmp_path / "demo"))
     assert rc == 0, err
     assert seen["viscosity_cst"] == 120.0
+
+
+def test_demo_lines_stay_one_line_when_piped(monkeypatch):
+    """The demo's default printer keeps a line of text on one line at any console width (a log
+    read with grep), while a table still fits the width."""
+    import io
+
+    from rich.console import Console
+    from rich.table import Table
+
+    from bayesense import cli_demo
+
+    buf = io.StringIO()
+    monkeypatch.setattr(cli_demo, "console", Console(file=buf, width=40, force_terminal=False))
+    line = "  step  1  shake f=0.50 Hz φ= +0.0°  →  belief  1.92 ± 0.95 log10 cSt   chosen in   0.0 ms"
+    cli_demo._show(line)
+    assert buf.getvalue() == line + "\n"
+    t = Table()
+    t.add_column("a long header that must wrap")
+    t.add_row("x" * 60)
+    buf.truncate(0)
+    buf.seek(0)
+    cli_demo._show(t)
+    assert max(len(r) for r in buf.getvalue().splitlines()) <= 40

@@ -13,8 +13,13 @@ from rich.table import Table
 from .cli import app, console, err_console, seed_option
 
 
+def _show(obj) -> None:
+    """The demo's default printer: a line of text stays one line (piped too), tables fit the width."""
+    console.print(obj, soft_wrap=isinstance(obj, str))
+
+
 def run_demo(seed: int = 0, viscosity_cst: float = 300.0, signal: str = "test3", report_dir: Path | None = None,
-             steps: int = 20, show=console.print) -> dict:
+             steps: int = 20, show=_show) -> dict:
     """The demo's work, callable from Python: returns the summary and writes the report if asked."""
     from .experiments import softrobot as S
     from .experiments import viscosity as V
