@@ -30,7 +30,7 @@ import bayesense
 from bayesense.errors import BayesenseError, ConfigError
 from bayesense.experiments import viscosity as V
 from bayesense.io import atomic_file
-from bayesense.outputs import check_output_file
+from bayesense.outputs import check_output_file, is_bayesense_json
 from bayesense.sim.bottle import TRAINING_LIQUIDS
 
 VISCOSITIES = (2, 5, 15, 30, 60, 250, 600, 1, 120, 1200)
@@ -67,14 +67,14 @@ RESULT = "viscosity unseen"  # this script's JSON, the only file its --out repla
 
 
 def _ours(path: Path) -> bool:
-    """Empty, or this script's JSON: its "result", or (written before it had one) strategies only,
-    each with its runs and coverage."""
+    """Empty, or this script's JSON: by its "result", or (written before it had one) strategies
+    only, each with its runs and coverage."""
+    if is_bayesense_json(path, RESULT):
+        return True
     try:
-        if path.stat().st_size == 0:
-            return True
         d = json.loads(path.read_text())
-        return d.get("result") == RESULT or (bool(d) and all(
-            isinstance(v, dict) and {"runs", "coverage_95", "mse_final"} <= v.keys() for v in d.values()))
+        return bool(d) and all(isinstance(v, dict) and {"runs", "coverage_95", "mse_final"} <= v.keys()
+                               for v in d.values())
     except (OSError, ValueError, AttributeError):
         return False
 
