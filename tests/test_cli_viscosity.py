@@ -407,6 +407,26 @@ def test_progress_bar(capsys):
     assert capsys.readouterr().err == ""  # no stale bar above the error line
 
 
+def test_progress_bar_stages(capsys):
+    """One line per stage, the job's placeholder line replaced by the first; a stage that ends before
+    its total (early stopping) is shown complete. A plain callback ignores stages."""
+    from bayesense.progress import progress_bar, stage
+
+    with progress_bar("placeholder", None) as adv:
+        stage(adv, "first stage", 4)
+        adv(4)
+        stage(adv, "second stage", 10)
+        adv(3)
+    err = capsys.readouterr().err
+    assert "placeholder" not in err
+    lines = [ln for ln in err.splitlines() if "stage" in ln]
+    assert len(lines) == 2 and "4/4" in lines[0] and "10/10" in lines[1]
+    calls = []
+    stage(calls.append, "ignored", 3)
+    stage(None, "ignored", 3)
+    assert calls == []
+
+
 # ------------------------------------------------------------------------------------------------
 # your own data: export the simulator's training set, train from the file, malformed files
 # ------------------------------------------------------------------------------------------------
@@ -417,7 +437,33 @@ ROUND_TRIP = {"points": 300, "seed": 3}  # 100 recordings per liquid; train_sens
 def simulator_models():
     """The reference: training directly from the simulated rig (as `viscosity train --seed 3 --points 300`)."""
     kw = {"seed": ROUND_TRIP["seed"], "n_points": ROUND_TRIP["points"]}
-    return {"auto": REAL_TRAIN(**kw).model, "vfe": REAL_TRAIN(**kw, kind="vfe").model}
+    rec = _StageRecorder()
+    return {"auto": REAL_TRAIN(**kw, progress=rec).model, "vfe": REAL_TRAIN(**kw, kind="vfe").model,
+            "stages": rec.stages}
+
+
+class _StageRecorder:
+    """A progress callback that shows stages: records each stage's (description, total, units done)."""
+
+    def __init__(self):
+        self.stages = []
+
+    def __call__(self, n=1):
+        self.stages[-1][2] += n
+
+    def stage(self, description, total):
+        self.stages.append([description, total, 0])
+
+
+def test_training_reports_its_stages(simulator_models):
+    """Training announces its four stages with their totals; each is advanced, never past its total
+    (the fits may stop early: fewer rounds than the total; the bar then shows the stage complete)."""
+    st = simulator_models["stages"]
+    assert [(d.split(" (")[0], t) for d, t, _ in st] == [
+        ("collecting recordings", ROUND_TRIP["points"]), ("fitting FITC", V.FIT_PHASES * V.FIT_MAX_ROUNDS),
+        ("fitting VFE", V.FIT_PHASES * V.FIT_MAX_ROUNDS), ("fitting the noise model", 3)]
+    assert st[0][2] == ROUND_TRIP["points"] and st[3][2] == 3
+    assert all(0 < done <= total for _, total, done in st[1:3])
 
 
 def _probe_inputs():

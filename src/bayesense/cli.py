@@ -131,7 +131,7 @@ def viscosity_train(
     if data is None:
         V.check_points(points)
     target = V.check_model_output(out, inputs=[data])  # before the work: a bad path fails now, not after it
-    with progress_bar("collect + fit", None, True) as adv:
+    with progress_bar("training", None, True) as adv:
         res = V.train_sensor_model(seed=seed, n_points=points, kind=kind, data=data, data_columns=columns,
                                    progress=adv)
     path = V.save_sensor_model(res.model, target)

@@ -40,6 +40,7 @@ from ..features.tactile import FEATURE_LOG_FLOOR, N_FEATURES
 from ..filters import ExactMoments, GPConditional, StateSpaceModel, update
 from ..gaussian import Gaussian
 from ..models import GP, GPHyper, fit_gp, grid_inducing, load, save
+from ..progress import stage
 from ..tables import BAND_SUM_TOL  # a row of features sums to 1 within it, in a file as in the API
 from .viscosity_noise import (
     NoiseWhitening,
@@ -57,6 +58,8 @@ FIRST_ACTION = (0.5, 0.0)
 PRIOR = (1.5, 1.0)
 TRAIN_THETA = (0.0, math.log10(120.0), math.log10(1200.0))
 INDUCING_SHAPE = (3, 33, 3)  # θ levels × frequencies × angles = 297 (see inducing_grid)
+FIT_MAX_ROUNDS = 25  # L-BFGS rounds per phase of the sensor model's fit (fit_gp's default; early stopping ends sooner)
+FIT_PHASES = 2  # hyperparameters, then the pseudo-inputs
 INIT_LENGTHSCALE = (1.0, 0.05, 15.0)  # initial (θ, f Hz, φ deg) lengthscales (see train_sensor_model)
 THETA_PLOT_RANGE = (-1.0, 4.0)
 
@@ -175,6 +178,7 @@ def train_sensor_model(
         check_points(n_points)
         from ..sim.bottle_data import collect_training_data
 
+        stage(progress, "collecting recordings", n_points)
         d = collect_training_data(n_points=n_points, seed=seed, progress=progress)
         theta, actions, feats = d.theta, d.actions, d.features
         groups = d.grasp_id
@@ -204,9 +208,10 @@ def train_sensor_model(
     fitted, metrics = {}, {}
     for k in kinds:
         t0 = time.perf_counter()
+        stage(progress, f"fitting {k.upper()} (L-BFGS rounds)", FIT_PHASES * FIT_MAX_ROUNDS)
         gp = fit_gp(Xt, Yt, kind=k, inducing_init=init, num_inducing=None if init is not None else min(297, Xt.shape[0]),
                     seed=seed, mean="constant", validation=(Xv, Yv), init_hyper=init_hyper,
-                    progress=(lambda *_: progress(1)) if progress else None)
+                    max_rounds=FIT_MAX_ROUNDS, progress=(lambda *_: progress(1)) if progress else None)
         metrics[k] = {**_heldout_metrics(gp, Xv, Yv), "seconds": time.perf_counter() - t0}
         fitted[k] = gp
     best = min(kinds, key=lambda k: metrics[k]["nll"])
@@ -214,12 +219,15 @@ def train_sensor_model(
     th = X[:, 0]
     bias_meta, bias_info = None, None
     if grasp_bias and groups is not None:
+        stage(progress, "fitting the noise model", 1 + bool(discrepancy) + bool(theta_jitter and nv >= 2))
         with torch.no_grad():
             resid = (Yt - gp.predict(Xt)[0]).numpy()
         gtrain = np.asarray(groups)[~vmask.numpy()]
         fit, bias_info = estimate_grasp_bias(resid, Xt[:, 1:].numpy(), gtrain, float(gp.params.noise_var), seed=seed)
+        _advance(progress)
         if discrepancy:
             disc = _discrepancy(gp, Xt, Yt, gtrain, seed, noise_cov=fit.noise_cov.numpy())
+            _advance(progress)
             if disc is not None:
                 Sd, lsd, field, bias_info["discrepancy"] = disc
                 dinfo = bias_info["discrepancy"]
@@ -233,6 +241,7 @@ def train_sensor_model(
             s2, bias_info["theta_jitter"] = estimate_theta_jitter(
                 gp, fit, Xv[:, 0], Xv[:, 1:], Yv, np.asarray(groups)[vmask.numpy()], discrepancy=False)
             fit = dataclasses.replace(fit, theta_jitter=s2)
+            _advance(progress)
         bias_meta = fit.to_meta()
     gp.meta = {
         "experiment": EXPERIMENT,
@@ -255,6 +264,11 @@ def train_sensor_model(
         gp.meta["grasp_bias"] = bias_meta
         gp.meta["grasp_bias_fit"] = bias_info
     return TrainResult(gp, metrics, int(Xt.shape[0]), int(nv))
+
+
+def _advance(progress) -> None:
+    if progress is not None:
+        progress(1)
 
 
 def check_training_set(theta, actions, features, *, where: str = "the training data", theta_col: str = "log10_cst",
