@@ -86,10 +86,14 @@ def real_scalar(v, name: str, err: type = OutOfDomainError) -> float:
         ShapeError: an array of more than one value. ``err``: not a real number (None, a string, a
         bool, complex).
     """
-    if is_real(v):
-        return float(v)
-    if isinstance(v, numbers.Real | decimal.Decimal) and not isinstance(v, bool):
-        return float(v)
+    try:
+        if is_real(v):
+            return float(v)
+        if isinstance(v, numbers.Real | decimal.Decimal) and not isinstance(v, bool):
+            return float(v)
+    except OverflowError:  # an int beyond float's range (10**400)
+        raise err(f"{name} must be a real number within float range (about ±1.8e308), got an integer of "
+                  f"{len(str(abs(int(v))))} digits") from None
     v = to_numpy(v)
     if isinstance(v, np.ndarray):
         if v.size != 1:

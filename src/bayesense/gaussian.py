@@ -11,20 +11,25 @@ from dataclasses import dataclass
 
 import torch
 
-from .checks import as_int
+from .checks import as_int, real_array
 from .errors import ConfigError, NonFiniteError, NotPSDError, NumericalWarning, ShapeError
 
 DEFAULT_DTYPE = torch.float64
 
 
 def as_tensor(x, dtype: torch.dtype = DEFAULT_DTYPE, name: str = "array") -> torch.Tensor:
-    """Convert numpy arrays / lists / tensors to a tensor of ``dtype`` (no copy when possible)."""
+    """Convert numpy arrays / lists / tensors of real numbers to a tensor of ``dtype`` (no copy when
+    possible). Booleans and complex numbers are refused: a cast would read True as 1 and drop an
+    imaginary part silently (:func:`bayesense.checks.real_array`)."""
     if isinstance(x, torch.Tensor):
+        if x.dtype == torch.bool or x.is_complex():
+            raise ShapeError(f"{name} must hold real numbers, got a tensor of {x.dtype}")
         t = x.to(dtype) if x.dtype != dtype else x
     else:
+        a = real_array(x, name)  # ShapeError for strings, None, ragged lists, bools, complex
         try:
-            t = torch.as_tensor(x, dtype=dtype)
-        except (TypeError, ValueError, RuntimeError) as exc:  # e.g. strings, ragged lists
+            t = torch.as_tensor(a, dtype=dtype)
+        except (TypeError, ValueError, RuntimeError) as exc:
             raise ShapeError(f"{name} could not be converted to a numeric array: {exc}") from exc
     return t
 
