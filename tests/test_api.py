@@ -58,6 +58,7 @@ def test_update_equals_eqs_6_7(gp):
     assert est.step_count == 3
 
 
+@pytest.mark.filterwarnings("ignore::bayesense.errors.ExtrapolationWarning")  # random band powers: like no liquid
 def test_next_action_prepares_the_update_it_is_used_by():
     """With the shipped model (noise model: the prepared path exists), the estimator's updates equal
     a RunBelief's plain updates on the same (action, observation) pairs, whether the user reports

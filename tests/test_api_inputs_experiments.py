@@ -552,3 +552,102 @@ def test_metadata_set_by_hand_as_numpy_is_usable(gp):
     with pytest.raises(ModelFileError, match="box_lower"):
         V.check_sensor_meta(GP(gp.params, gp.hyper, meta={**gp.meta, "box_lower": np.array([1.05, -20.0]),
                                                            "box_upper": np.array([1.0, 20.0])}))
+
+
+# ------------------------------------------------------------------------------------------------
+# session 20's API review: strings and booleans as numbers, loose shapes, beliefs far outside the model
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("prior", ["12", {"a": 1, "b": 2}, ("1.5", "1.0"), (True, True), (1.5 + 0j, 1.0), 3.0])
+def test_prior_must_be_two_real_numbers(gp, prior):
+    """``prior="12"`` was read as mean 1, variance 2; a dict raised KeyError."""
+    with pytest.raises(ConfigError, match="two real numbers"):
+        ViscosityEstimator(model=gp, prior=prior)
+    with pytest.raises(ConfigError, match="two real numbers"):
+        V.landscape(gp, *prior, n=3) if isinstance(prior, tuple) else V.check_run_options(30.0, prior=prior)
+
+
+def test_prior_given_as_arrays_is_the_same_prior(gp):
+    assert V._check_prior(np.array([1.5, 1.0])) == V._check_prior(torch.tensor([1.5, 1.0])) == (1.5, 1.0)
+
+
+@pytest.mark.parametrize("cst", [True, "300", None, [30.0]])
+def test_viscosity_must_be_a_number(gp, cst):
+    """``run_estimation(gp, True)`` ran a 1 cSt bottle and ``check_liquid("300")`` a 300 cSt one."""
+    with pytest.raises(OutOfDomainError, match="viscosity"):
+        V.run_estimation(gp, cst, strategy="random", steps=1)
+    with pytest.raises(OutOfDomainError, match="viscosity"):
+        V.check_liquid(cst)
+    assert V.check_liquid(np.float64(30.0)) == V.check_liquid(30)
+
+
+@pytest.mark.parametrize("shape", [(2, 1), (1, 1, 2)])
+def test_estimator_action_must_be_one_action(gp, feats, shape):
+    est = ViscosityEstimator(model=gp, strategy="random")
+    with pytest.raises(ShapeError, match=r"shape \(2,\) or \(1, 2\)"):
+        est.update(np.reshape([0.5, 0.0], shape), feats[0])
+    with pytest.raises(ShapeError, match=r"shape \(11,\) or \(1, 11\)"):
+        est.update((0.5, 0.0), feats[0][:, None])
+    with pytest.raises(ShapeError, match="real numbers"):
+        est.update((True, False), feats[0])
+    with pytest.raises(ShapeError, match="real numbers"):
+        est.update((0.5 + 1j, 0.0), feats[0])
+    assert est.step_count == 0
+    a = est.update([[0.5, 0.0]], feats[0][None, :])  # one row of each is one action, one observation
+    b = ViscosityEstimator(model=gp, strategy="random").update((0.5, 0.0), feats[0])
+    assert (a.mean, a.variance) == (b.mean, b.variance)
+
+
+def test_a_belief_far_outside_the_model_warns(gp, feats, tmp_path):
+    """Band powers unlike any recording (all power in the last bin) drive the mean below 0.1 cSt:
+    each such update warns; updates on the rig's own recordings do not."""
+    import warnings
+
+    from bayesense.errors import ExtrapolationWarning
+    from bayesense.tables import write_csv
+
+    est = ViscosityEstimator(model=gp, strategy="random", seed=1)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # the rig's recordings: no warning of any kind
+        for a, y in zip(ACTIONS, feats, strict=True):
+            e = est.update(a, y)
+    assert -1 <= e.mean <= 4
+    est = ViscosityEstimator(model=gp, strategy="random", seed=1)
+    y = np.eye(11)[10]
+    with pytest.warns(ExtrapolationWarning, match="outside \\[-1, 4\\].*extrapolation"):
+        for a in ACTIONS * 4:
+            e = est.update(a, y)
+    assert e.mean < -1
+    rows = np.array(ACTIONS * 4)
+    cols = {"frequency_hz": rows[:, 0], "angle_deg": rows[:, 1]} | {f"y{k}": np.full(len(rows), y[k]) for k in range(11)}
+    path = write_csv(tmp_path / "far.csv", cols)
+    with pytest.warns(ExtrapolationWarning) as rec:
+        res = V.estimate_from_file(gp, path)
+    assert len(rec) == 1 and res.steps[-1].mean == pytest.approx(e.mean, abs=1e-12)  # once per file
+
+
+def test_cli_shows_a_warning_as_one_line(gp, tmp_path, capsys, monkeypatch):
+    from bayesense import cli
+    from bayesense.tables import write_csv
+
+    rows = np.array(ACTIONS * 4)
+    y = np.eye(11)[10]
+    cols = {"frequency_hz": rows[:, 0], "angle_deg": rows[:, 1]} | {f"y{k}": np.full(len(rows), y[k]) for k in range(11)}
+    path = write_csv(tmp_path / "far.csv", cols)
+    d = tmp_path / "m"
+    V.save_sensor_model(gp, d)
+    rc = cli.main(["viscosity", "estimate", "--observations", str(path), "--model", str(d)])
+    err = capsys.readouterr().err
+    assert rc == 0
+    lines = [ln for ln in err.splitlines() if "warning" in ln]
+    assert len(lines) == 1 and lines[0].startswith("warning: step ") and "extrapolation" in lines[0]
+    assert "ExtrapolationWarning" not in err and ".py:" not in err  # not Python's path:line form
+
+
+def test_estimator_stops_at_max_steps_and_keeps_its_belief(gp, feats, monkeypatch):
+    monkeypatch.setattr(V, "MAX_STEPS", 3)
+    est = ViscosityEstimator(model=gp, strategy="random", steps=3)
+    for a, y in zip(ACTIONS, feats, strict=True):
+        e = est.update(a, y)
+    with pytest.raises(ConfigError, match="3 updates"):
+        est.update(ACTIONS[0], feats[0])
+    assert est.step_count == 3 and float(est.belief.mean[0]) == e.mean

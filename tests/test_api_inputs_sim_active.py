@@ -387,3 +387,124 @@ def test_make_strategy_checks_first_action_steps_and_options(model):
         make_strategy("active", box, first, gp="x")
     st = make_strategy("grid", box, np.array(first), num_steps=np.int64(5))
     assert st.first_action == tuple(float(v) for v in first) and st.num_steps == 5
+
+
+# ------------------------------------------------------------------------------------------------
+# session 20's API review: booleans, strings and loose shapes in the action-selection room
+# ------------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("lo, hi", [("01", "12"), (("0", "0"), ("1", "1")), ((False,), (True,)), (0.3, 1.1)])
+def test_action_box_refuses_strings_and_bools_as_bounds(lo, hi):
+    from bayesense.active import ActionBox
+
+    with pytest.raises(ShapeError, match="sequences of numbers"):
+        ActionBox(lo, hi)
+    # numpy and torch bounds are numbers
+    assert ActionBox(np.array([0.3, -25.0]), torch.tensor([1.1, 25.0], dtype=F64)).upper == (1.1, 25.0)
+
+
+@pytest.mark.parametrize("tol", [float("nan"), 1e6, 0.02, -1e-3, "a", True])
+def test_box_validate_refuses_a_bad_edge_tolerance(model, tol):
+    """A NaN or huge tol once let any action through, clamped onto the edge."""
+    _, box, _ = model
+    with pytest.raises(ConfigError, match="tol"):
+        box.validate([50.0, 400.0], tol=tol)
+    with pytest.raises(OutOfDomainError):
+        box.validate([50.0, 400.0], tol=0.01)
+    assert box.validate([1.1 + 1e-4, 0.0], tol=1e-3).tolist() == [1.1, 0.0]  # 1e-4 Hz is within 0.1 % of 0.8 Hz
+
+
+def test_box_grid_refuses_a_grid_too_large_to_build(model):
+    _, box, _ = model
+    with pytest.raises(ConfigError, match="more than 10,000,000"):
+        box.grid(10**6)  # 10^12 points: was an 8 TB allocation
+
+
+def test_gaussian_mi_refuses_asymmetric_covariances_and_bad_batches():
+    """Cholesky reads the lower triangle only: an asymmetric Σ or S once gave the MI of its lower half."""
+    from bayesense.active import gaussian_mi
+
+    eye1 = torch.eye(1, dtype=F64)
+    half = torch.tensor([[1.0, 0.5], [0.0, 1.0]], dtype=F64)
+    with pytest.raises(NotPSDError, match="belief_cov is not symmetric"):
+        gaussian_mi(half, torch.full((2, 1), 0.1, dtype=F64), eye1)
+    with pytest.raises(NotPSDError, match="S is not symmetric"):
+        gaussian_mi(eye1, torch.full((1, 2), 0.1, dtype=F64), half)
+    with pytest.raises(ShapeError, match="do not broadcast"):
+        gaussian_mi(eye1.expand(3, 1, 1), 0.1 * eye1.expand(4, 1, 1), eye1)
+    with pytest.raises(ShapeError, match="at least one"):
+        gaussian_mi(torch.zeros(0, 0, dtype=F64), torch.zeros(0, 1, dtype=F64), eye1)
+    with pytest.raises(ShapeError, match="real numbers"):
+        gaussian_mi(torch.eye(1, dtype=torch.bool), 0.1 * eye1, eye1)
+    # the closed form of one θ dim and one output: -½ log(1 - c²/(σ² s))
+    assert float(gaussian_mi(2.0 * eye1, 0.5 * eye1, 3.0 * eye1)) == pytest.approx(-0.5 * math.log(1 - 0.25 / 6), 1e-14)
+
+
+def test_information_objective_refuses_loose_shapes_and_bools(model):
+    from bayesense.active import InformationObjective
+
+    gp, _, _ = model
+    x = torch.tensor([[0.9, 20.0]], dtype=F64)
+    ref = InformationObjective(gp, [1.5], [[1.0]])(x)
+    for cov in (1.0, [1.0], [[1.0]], np.array([[1.0]])):  # one θ dim: a scalar variance is fine
+        assert torch.equal(InformationObjective(gp, [1.5], cov)(x), ref)
+    with pytest.raises(ShapeError, match=r"\(1, 1\)"):
+        InformationObjective(gp, [1.5], [[1.0, 0.0]])
+    with pytest.raises(ShapeError, match="vector"):
+        InformationObjective(gp, [[1.5]], [[1.0]])
+    with pytest.raises(ShapeError, match="uncertain_dims"):
+        InformationObjective(gp, [1.5], [[1.0]], uncertain_dims=0)
+    with pytest.raises(ShapeError, match="real numbers"):
+        InformationObjective(gp, [True], [[1.0]])
+    with pytest.raises(ShapeError, match="real numbers"):
+        InformationObjective(gp, [1.5 + 1j], [[1.0]])
+
+
+def test_optimize_action_refuses_a_non_callable_or_non_differentiable_objective(model):
+    from bayesense.active import optimize_action
+
+    _, box, _ = model
+    with pytest.raises(ConfigError, match="callable"):
+        optimize_action(3, box)
+    with pytest.raises(ConfigError, match="autograd"):  # was autograd's "element 0 of tensors does not require grad"
+        optimize_action(lambda X: torch.zeros(X.shape[0], dtype=F64), box, time_cap_s=math.inf)
+
+
+@pytest.mark.parametrize("cap", ["0.1", True, None, [0.1]])
+def test_time_cap_must_be_a_number(model, cap):
+    """A string cap passed the check and failed mid-run, at the first active selection."""
+    from bayesense.active import InformationObjective, make_strategy, optimize_action
+
+    gp, box, first = model
+    with pytest.raises(ConfigError, match="time_cap_s"):
+        make_strategy("active", box, first, gp=gp, time_cap_s=cap)
+    with pytest.raises(ConfigError, match="time_cap_s"):
+        optimize_action(InformationObjective(gp, [1.5], [[1.0]]), box, time_cap_s=cap)
+    assert make_strategy("active", box, first, gp=gp, time_cap_s=np.float32(0.25)).time_cap_s == 0.25
+
+
+def test_scoring_grid_for_refuses_a_non_model_or_bad_dims(model):
+    from bayesense.active.optimize import scoring_grid_for
+
+    gp, box, _ = model
+    assert scoring_grid_for(gp, box) == scoring_grid_for(gp, box, action_dims=[1, 2])
+    with pytest.raises(ConfigError, match="GP"):
+        scoring_grid_for("gp", box)
+    with pytest.raises(ShapeError, match="action_dims"):
+        scoring_grid_for(gp, box, action_dims=[7, 8])
+
+
+def test_strategies_refuse_bad_steps_and_steps_past_their_plan(model):
+    from bayesense.active import make_strategy
+
+    gp, box, first = model
+    g = torch.Generator().manual_seed(0)
+    for name in ("random", "grid", "frequency"):
+        s = make_strategy(name, box, first, 5)
+        for step in (0, -1, 2.5, True, "2"):
+            with pytest.raises(ConfigError, match="step must be an int"):
+                s.select(step, None, g)
+        assert s.select(5, None, g).action.shape == (2,)  # the plan's last step
+    for name in ("grid", "frequency"):
+        with pytest.raises(ConfigError, match="past the plan"):
+            make_strategy(name, box, first, 5).select(6, None, g)
+    assert make_strategy("random", box, first, 5).select(6, None, g).action.shape == (2,)  # no plan to leave

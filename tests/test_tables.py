@@ -57,7 +57,12 @@ def test_missing_column_names_it_and_lists_the_file_columns(tmp_path):
 
 @pytest.mark.parametrize(("cell", "what"), [("abc", "holds 'abc', not a number"), ("", "is empty"),
                                             ("nan", "NaN/inf not allowed"), ("inf", "NaN/inf not allowed"),
-                                            ("-inf", "NaN/inf not allowed")])
+                                            ("-inf", "NaN/inf not allowed"),
+                                            # float() takes these; a data file holds them by mistake
+                                            ("1_000", "holds '1_000', not a number"),
+                                            ("\u0661\u0662", "holds '\u0661\u0662', not a number"),
+                                            ("0x1A", "holds '0x1A', not a number"),
+                                            ("True", "holds 'True', not a number")])
 def test_bad_cells_name_row_line_and_column(tmp_path, cell, what):
     # a comment line and a blank line: data row 3 is on file line 6
     text = "# logged 2024\nx,y\n1,2\n\n3,4\n5," + cell + "\n7,8\n"
@@ -122,9 +127,20 @@ def test_check_rate(tmp_path):
     assert check_rate(read_table(write_csv(tmp_path / "r3.csv", {"time_s": t_ok})), 25.0) == 25.0
     # no time column: nothing to check
     assert check_rate(read_table(write(tmp_path, "v\n1\n2\n")), 25.0) == 25.0
-    for bad_rate in (0.0, -25.0, float("nan"), float("inf"), "fast"):
+    for bad_rate in (0.0, -25.0, float("nan"), float("inf"), "fast", "25", True, None):
         with pytest.raises(ConfigError, match="rate"):
             check_rate(t, bad_rate)
+    good = read_table(write_csv(tmp_path / "r4.csv", {"time_s": np.arange(10) * 0.04}))
+    assert check_rate(good, np.float32(25.0)) == 25.0 and check_rate(good, 25) == 25.0
+
+
+def test_check_frame_rate_takes_numbers_only():
+    from bayesense.tables import check_frame_rate
+
+    assert check_frame_rate(30) == 30.0 and check_frame_rate(np.float64(12.5)) == 12.5
+    for bad in ("30", True, None, 5.0, float("inf")):  # 5 Hz: Nyquist below the 2.9 Hz band edge
+        with pytest.raises(ConfigError, match="frame rate"):
+            check_frame_rate(bad)
 
 
 def test_parquet_round_trip_and_errors(tmp_path):
@@ -151,6 +167,18 @@ def test_parquet_round_trip_and_errors(tmp_path):
         numeric_column(t, "s")
     with pytest.raises(DataFileError, match="row 2 column 'z'"):
         numeric_column(t, "z")
+    # a text column of plain numbers reads as numbers; digit grouping, non-ASCII digits and a boolean
+    # column are refused, as in a CSV
+    pq.write_table(pa.table({"s": [" 1.5", "-2e-3", "7"], "g": ["1", "1_0", "3"], "u": ["1", "2", "\u0663"],
+                             "b": [True, False, True]}), tmp_path / "text.pq")
+    t = read_table(tmp_path / "text.pq")
+    np.testing.assert_array_equal(numeric_column(t, "s"), [1.5, -2e-3, 7.0])
+    with pytest.raises(DataFileError, match="row 2 column 'g' holds '1_0'"):
+        numeric_column(t, "g")
+    with pytest.raises(DataFileError, match="row 3 column 'u'"):
+        numeric_column(t, "u")
+    with pytest.raises(DataFileError, match="column 'b' holds booleans"):
+        numeric_column(t, "b")
     pq.write_table(pa.table({"x": pa.array([], type=pa.float64())}), tmp_path / "empty.parquet")
     with pytest.raises(DataFileError, match="no data rows"):
         read_table(tmp_path / "empty.parquet")

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import ShapeError
+from .errors import ConfigError, ShapeError
 from .gaussian import as_tensor, check_finite
 
 
@@ -126,16 +126,26 @@ class ViscosityEstimator:
             ShapeError: not 2 action values or not E observation values. NonFiniteError: NaN/inf.
             OutOfDomainError: an action outside the model's box, or an observation that is not
                 normalized band powers (:func:`bayesense.experiments.viscosity.check_band_powers`).
+            ConfigError: the run already had :data:`~bayesense.experiments.viscosity.MAX_STEPS` updates.
+
+        Warns:
+            ExtrapolationWarning: the belief's mean left the θ range the rig and model cover
+            (:func:`bayesense.experiments.viscosity.warn_if_outside_domain`).
         """
         from .experiments import viscosity as V
 
+        if self.step_count >= V.MAX_STEPS:
+            raise ConfigError(f"this run has had {V.MAX_STEPS} updates, the most one belief takes (each distinct "
+                              "action adds 11 values to it); start a new estimator with this belief as its prior")
         a = as_tensor(action, name="action").detach()
-        if a.numel() != 2:
-            raise ShapeError(f"action must be 2 values (frequency_hz, angle_deg), got shape {tuple(a.shape)}")
+        if a.shape not in ((2,), (1, 2)):
+            raise ShapeError(f"action must be 2 values (frequency_hz, angle_deg), shape (2,) or (1, 2), got shape "
+                             f"{tuple(a.shape)}")
         x = self.box.validate(a.reshape(-1))
         y = as_tensor(observation, name="observation").detach()
-        if y.numel() != self.gp.output_dim:
-            raise ShapeError(f"observation must have {self.gp.output_dim} values, got shape {tuple(y.shape)}")
+        E = self.gp.output_dim
+        if y.shape not in ((E,), (1, E)):
+            raise ShapeError(f"observation must be {E} values, shape ({E},) or (1, {E}), got shape {tuple(y.shape)}")
         y = check_finite(y.reshape(-1), "observation")
         y = V.model_observation(self.gp, y.numpy(), x.numpy())
         t0 = time.perf_counter()
@@ -145,8 +155,10 @@ class ViscosityEstimator:
         prepare_ms = self._last_prepare_ms if self._run.used_prepared else 0.0
         self._last_prepare_ms = 0.0
         self.step_count += 1
-        return Estimate(float(belief.mean[0]), float(belief.cov[0, 0]), self.step_count, ms,
-                        self._last_select_ms, prepare_ms)
+        est = Estimate(float(belief.mean[0]), float(belief.cov[0, 0]), self.step_count, ms,
+                       self._last_select_ms, prepare_ms)
+        V.warn_if_outside_domain(est.mean, est.step)
+        return est
 
 
 class SoftRobotEstimator:

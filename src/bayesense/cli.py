@@ -16,7 +16,7 @@ from rich.console import Console
 from rich.markup import escape
 from rich.table import Table
 
-from .errors import BayesenseError, ConfigError
+from .errors import BayesenseError, ConfigError, ExtrapolationWarning, LayoutWarning, NumericalWarning
 
 app = typer.Typer(
     add_completion=False,
@@ -361,6 +361,9 @@ def _register_optional():
             importlib.import_module(f"{__package__}.{name}")
 
 
+_OWN_WARNINGS = (ExtrapolationWarning, LayoutWarning, NumericalWarning)  # shown without their class name
+
+
 def _one_line(exc: BaseException) -> str:
     """The message as one line of literal text (rich markup such as ``[x]`` in a path is escaped)."""
     return escape(" ".join(str(exc).split()))
@@ -376,8 +379,18 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     torch.set_num_threads(int(os.environ.get("BAYESENSE_THREADS", "1")))
+    import warnings
+
+    def one_line_warning(message, category, filename, lineno, file=None, line=None):
+        # a warning is one line on stderr, like an error, not Python's two (path:line, then the source)
+        what = "" if issubclass(category, _OWN_WARNINGS) else f"{category.__name__}: "
+        err_console.print(f"[bold yellow]warning:[/] {what}{_one_line(message)}", highlight=False, soft_wrap=True,
+                          markup=True)
+
     try:
-        rv = app(args=argv, standalone_mode=False)
+        with warnings.catch_warnings():
+            warnings.showwarning = one_line_warning
+            rv = app(args=argv, standalone_mode=False)
     except BayesenseError as exc:
         err_console.print(f"[bold red]error:[/] {_one_line(exc)}", highlight=False, soft_wrap=True)
         return 2

@@ -51,5 +51,9 @@ class NumericalWarning(UserWarning):
     """Numerics needed a repair (jitter added to a Cholesky, covariance re-symmetrized, ...)."""
 
 
+class ExtrapolationWarning(UserWarning):
+    """A result lies outside the range the model covers (a belief far beyond the trained liquids)."""
+
+
 class LayoutWarning(UserWarning):
     """An input's layout looks wrong (a transposed array, say); the work went ahead on it as given."""

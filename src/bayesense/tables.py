@@ -17,6 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
+from .checks import is_finite_real
 from .errors import ConfigError, DataFileError
 
 N_VISCOSITY_FEATURES = 11
@@ -109,6 +110,17 @@ def require_columns(table: Table, names: list[str], what: str = "") -> None:
         )
 
 
+def _number(cell: str) -> float:
+    """A cell's number as Python reads a plain decimal literal (``1.5``, ``-2e-3``, ``nan``, ``inf``).
+
+    ``float`` alone also takes ``1_000`` (PEP 515 digit grouping) and non-ASCII digits (``١٢``),
+    which a data file is far more likely to hold by mistake than by intent: refused (ValueError).
+    """
+    if "_" in cell or not cell.isascii():
+        raise ValueError(cell)
+    return float(cell)
+
+
 def numeric_column(table: Table, name: str, *, allow_nan: bool = False) -> np.ndarray:
     """Column ``name`` as float64; raises DataFileError naming the first bad row."""
     require_columns(table, [name])
@@ -118,7 +130,7 @@ def numeric_column(table: Table, name: str, *, allow_nan: bool = False) -> np.nd
         for i, r in enumerate(table.rows):
             cell = r[j].strip()
             try:
-                v = float(cell)
+                v = _number(cell)
             except ValueError:
                 what = "is empty" if cell == "" else f"holds {cell!r}, not a number"
                 raise DataFileError(f"{table.path}: {table.where(i)} column '{name}' {what}") from None
@@ -126,16 +138,23 @@ def numeric_column(table: Table, name: str, *, allow_nan: bool = False) -> np.nd
                 raise DataFileError(f"{table.path}: {table.where(i)} column '{name}' is {cell} (NaN/inf not allowed)")
             out[i] = v
         return out
-    col = table.arrays[name]
-    try:
-        out = np.asarray(col, dtype=np.float64)
-    except (TypeError, ValueError):
+    col = np.asarray(table.arrays[name])
+    if col.dtype.kind == "b":
+        raise DataFileError(f"{table.path}: column '{name}' holds booleans, not numbers")
+    if col.dtype.kind in "iuf":
+        out = col.astype(np.float64)
+    else:  # strings or objects: each cell a real number or a plain decimal string
+        out = np.empty(len(col))
         for i, v in enumerate(col):
             try:
-                float(v)
-            except (TypeError, ValueError):
+                if isinstance(v, str):
+                    out[i] = _number(v.strip())
+                elif isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool | np.bool_):
+                    out[i] = float(v)
+                else:
+                    raise ValueError(v)
+            except (TypeError, ValueError, OverflowError):
                 raise DataFileError(f"{table.path}: row {i + 1} column '{name}' holds {v!r}, not a number") from None
-        raise
     if not allow_nan:
         bad = np.flatnonzero(~np.isfinite(out))
         if bad.size:
@@ -145,10 +164,7 @@ def numeric_column(table: Table, name: str, *, allow_nan: bool = False) -> np.nd
 
 def check_rate(table: Table, rate_hz: float, time_col: str = "time_s", rel_tol: float = 0.02) -> float:
     """If the file has a time column, check its spacing equals 1/rate (returns the rate used)."""
-    try:
-        rate_ok = math.isfinite(float(rate_hz)) and float(rate_hz) > 0
-    except (TypeError, ValueError):
-        rate_ok = False
+    rate_ok = is_finite_real(rate_hz) and float(rate_hz) > 0  # not a bool or a string
     if not rate_ok:
         raise ConfigError(f"the sample rate must be a finite number > 0 Hz, got {rate_hz!r}")
     if time_col not in table.columns:
@@ -332,10 +348,7 @@ def _check_times(table: Table, t: np.ndarray, starts, ends, rate_hz: float, name
 def check_frame_rate(rate_hz) -> float:
     from .features.tactile import BAND_HZ
 
-    try:
-        r = float(rate_hz)
-    except (TypeError, ValueError):
-        r = float("nan")
+    r = float(rate_hz) if is_finite_real(rate_hz) else math.nan  # not a bool or a string
     if not (math.isfinite(r) and r > 2 * BAND_HZ[1]):
         raise ConfigError(f"the frame rate must be a number > {2 * BAND_HZ[1]:g} Hz (Nyquist above the "
                           f"{BAND_HZ[1]:g} Hz band edge), got {rate_hz!r}")

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..checks import is_int
+from ..checks import is_finite_real, is_int, real_scalar
 from ..errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 from ..gaussian import as_tensor, check_finite
 
@@ -24,6 +24,10 @@ def edge_tolerance(lower, upper) -> np.ndarray:
     """
     lo, hi = np.asarray(lower, dtype=np.float64), np.asarray(upper, dtype=np.float64)
     return np.maximum(1e-9 * (hi - lo), 4 * _F32_EPS * np.maximum(np.abs(lo), np.abs(hi)))
+
+
+MAX_EDGE_TOL = 0.01  # validate(tol=...): at most 1 % of a dim's span is "on the edge"
+MAX_GRID_POINTS = 10**7  # grid(): 160 MB of float64 actions in 2-D
 
 
 @dataclass(frozen=True)
@@ -45,11 +49,16 @@ class ActionBox:
     units: tuple[str, ...] = ()
 
     def __post_init__(self) -> None:
-        try:
-            lo = tuple(float(v) for v in self.lower)
-            hi = tuple(float(v) for v in self.upper)
-        except (TypeError, ValueError) as exc:
-            raise ShapeError(f"box bounds must be sequences of numbers, got {self.lower!r}, {self.upper!r}") from exc
+        def bounds(v) -> tuple[float, ...]:
+            if isinstance(v, str | bytes) or not hasattr(v, "__iter__"):  # a string would be read char by char
+                raise ShapeError(f"box bounds must be sequences of numbers, got {self.lower!r}, {self.upper!r}")
+            try:
+                return tuple(real_scalar(b, "a box bound", ShapeError) for b in v)
+            except ShapeError as exc:  # a bound that is not one real number (a bool, a string, an array)
+                raise ShapeError(f"box bounds must be sequences of numbers, got {self.lower!r}, "
+                                 f"{self.upper!r}") from exc
+
+        lo, hi = bounds(self.lower), bounds(self.upper)
         if len(lo) != len(hi) or not lo:
             raise ShapeError(f"box lower and upper need one bound per dim (at least one), got {len(lo)} and {len(hi)}")
         if not all(math.isfinite(v) for v in lo + hi):
@@ -89,6 +98,9 @@ class ActionBox:
         :func:`edge_tolerance` (a float32 1.1 Hz is on the edge), else that fraction of each
         dim's span (0: strictly inside or on the box).
         """
+        if tol is not None and not (is_finite_real(tol) and 0.0 <= tol <= MAX_EDGE_TOL):
+            raise ConfigError(f"tol must be a number in [0, {MAX_EDGE_TOL:g}] (a fraction of each dim's span within "
+                              f"which a value just outside is put on the edge), got {tol!r}")
         x = as_tensor(x, name=name)
         if x.shape[-1:] != (self.dim,):
             raise ShapeError(f"{name} must end in {self.dim} values {self.names}; got shape {tuple(x.shape)}")
@@ -130,6 +142,9 @@ class ActionBox:
     def grid(self, n: int | tuple[int, ...]) -> torch.Tensor:
         """A full grid ``(prod(n), dim)`` over the box (``n`` points per dim, each >= 1)."""
         ns = self.grid_shape(n)
+        if math.prod(ns) > MAX_GRID_POINTS:
+            raise ConfigError(f"a grid of {' x '.join(map(str, ns))} = {math.prod(ns):,} points is more than "
+                              f"{MAX_GRID_POINTS:,}; use fewer points per dim")
         axes = [torch.linspace(lo, hi, k, dtype=torch.float64) for lo, hi, k in zip(self.lower, self.upper, ns, strict=True)]
         mesh = torch.meshgrid(*axes, indexing="ij")
         return torch.stack([m.reshape(-1) for m in mesh], -1)

@@ -24,9 +24,9 @@ FAR_FROM_DATA_LENGTHSCALES = 20.0
 
 
 def _float_tensor(x, name: str) -> torch.Tensor:
-    if isinstance(x, torch.Tensor):
-        return x if x.is_floating_point() else x.to(torch.float64)
-    return as_tensor(x, name=name)
+    if isinstance(x, torch.Tensor) and x.is_floating_point():
+        return x  # its dtype kept
+    return as_tensor(x, name=name)  # float64; booleans and complex numbers refused
 
 
 def gaussian_mi(belief_cov: torch.Tensor, C: torch.Tensor, S: torch.Tensor) -> torch.Tensor:
@@ -55,8 +55,19 @@ def gaussian_mi(belief_cov: torch.Tensor, C: torch.Tensor, S: torch.Tensor) -> t
     if belief_cov.shape[-2:] != (Du, Du) or S.shape[-2:] != (E, E):
         raise ShapeError(f"gaussian_mi: C is (..., {Du}, {E}), so belief_cov must be (..., {Du}, {Du}) and S "
                          f"(..., {E}, {E}); got {tuple(belief_cov.shape)} and {tuple(S.shape)}")
+    if Du == 0 or E == 0:
+        raise ShapeError(f"gaussian_mi needs at least one hidden and one observed dim; got C of shape {tuple(C.shape)}")
+    try:
+        torch.broadcast_shapes(belief_cov.shape[:-2], C.shape[:-2], S.shape[:-2])
+    except RuntimeError:
+        raise ShapeError(f"gaussian_mi: the batch shapes of belief_cov {tuple(belief_cov.shape)}, C {tuple(C.shape)} "
+                         f"and S {tuple(S.shape)} do not broadcast") from None
     for t, name in ((belief_cov, "belief_cov"), (C, "C"), (S, "S")):
         check_finite(t, name)
+    for t, name in ((belief_cov, "belief_cov"), (S, "S")):  # Cholesky would read the lower triangle only
+        asym = float((t - t.transpose(-1, -2)).detach().abs().amax())
+        if asym > 1e-8 * max(1.0, float(t.detach().diagonal(dim1=-2, dim2=-1).abs().amax())):
+            raise NotPSDError(f"{name} is not symmetric (max |A - A^T| = {asym:.3e}); expected a covariance matrix")
     with torch.no_grad():
         Sd, Cd, Bd = S.detach(), C.detach(), belief_cov.detach()
         if bool((torch.linalg.cholesky_ex(Bd).info != 0).any()):
@@ -108,16 +119,22 @@ class InformationObjective:
         params = getattr(gp, "params", None)
         if not (hasattr(gp, "partial_moments") and hasattr(params, "support") and hasattr(params, "lengthscale")):
             raise ConfigError(f"gp must be a bayesense sensor model (a GP), got {gp!r}")
-        belief_mean = as_tensor(belief_mean, name="belief mean").reshape(-1)
+        belief_mean = as_tensor(belief_mean, name="belief mean")
+        if belief_mean.dim() > 1:
+            raise ShapeError(f"belief mean must be a vector (Du,), got shape {tuple(belief_mean.shape)}")
+        belief_mean = belief_mean.reshape(-1)
         Du = belief_mean.shape[0]
         D = int(params.support.shape[-1])
+        if uncertain_dims is not None and (isinstance(uncertain_dims, str | bytes)
+                                           or not hasattr(uncertain_dims, "__iter__")):
+            raise ShapeError(f"uncertain_dims must be a sequence of input dims (ints), got {uncertain_dims!r}")
         dims = list(range(Du)) if uncertain_dims is None else list(uncertain_dims)
         if not 1 <= Du < D or len(dims) != Du or len(set(dims)) != Du or not all(
                 hasattr(d, "__index__") and not isinstance(d, bool) and 0 <= d < D for d in dims):
             raise ShapeError(f"the belief mean has {Du} value(s) and uncertain_dims {dims}; the sensor model has {D} "
                              f"inputs: expected 1..{D - 1} distinct dims in 0..{D - 1}, one per mean value")
         cov = as_tensor(belief_cov, name="belief cov")
-        if cov.numel() != Du * Du:
+        if cov.shape != (Du, Du) and not (Du == 1 and cov.dim() < 2 and cov.numel() == 1):  # (Du, Du); a scalar for Du 1
             raise ShapeError(f"belief_cov must be ({Du}, {Du}) for a mean of {Du} value(s), got shape {tuple(cov.shape)}")
         if box is not None and getattr(box, "dim", None) != D - Du:
             raise ShapeError(f"box must be an ActionBox over the model's {D - Du} action dim(s), got {box!r}")

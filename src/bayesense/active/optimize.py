@@ -113,12 +113,17 @@ def scoring_grid_for(gp, box: ActionBox, action_dims=None, min_points: int = 11,
     _int_option("min_points", min_points, 1)
     _int_option("max_points", max_points, min_points)
     _real_option("per_lengthscale", per_lengthscale, positive=True)
-    ls = gp.params.lengthscale
+    ls = getattr(getattr(gp, "params", None), "lengthscale", None)
+    if ls is None or not hasattr(gp, "input_dim"):
+        raise ConfigError(f"gp must be a bayesense GP (its lengthscales size the grid), got {gp!r}")
+    if not isinstance(box, ActionBox):
+        raise ConfigError(f"box must be an ActionBox, got {box!r}")
     dims = list(range(gp.input_dim - box.dim, gp.input_dim)) if action_dims is None else list(action_dims)
+    if len(dims) != box.dim or not all(is_int(d) and 0 <= d < gp.input_dim for d in dims):
+        raise ShapeError(f"action_dims must be {box.dim} input dim(s) of the model (0 … {gp.input_dim - 1}), "
+                         f"got {action_dims!r}")
     align = (None,) * len(dims) if align is None else tuple(align)
     if len(align) != len(dims):
-        from ..errors import ShapeError
-
         raise ShapeError(f"align needs one entry per action dim ({len(dims)}), got {len(align)}")
     out = []
     for d, lo, hi, nodes in zip(dims, box.lower, box.upper, align, strict=True):
@@ -204,12 +209,10 @@ class OptimizeResult:
 
 def check_time_cap(value, name: str = "time_cap_s", unit: str = "seconds", positive: bool = False) -> float:
     """A search's wall-clock cap: a number ≥ 0 (> 0 with ``positive``; ``math.inf``: no cap)."""
+    from ..checks import is_real
     from ..errors import ConfigError
 
-    try:
-        v = float(value)
-    except (TypeError, ValueError):
-        v = math.nan
+    v = float(value) if is_real(value) else math.nan  # not a bool, a string or None
     if math.isnan(v) or v < 0 or (positive and v == 0):
         raise ConfigError(f"{name} must be a number of {unit} {'>' if positive else '>='} 0 (inf: no cap), "
                           f"got {value!r}")
@@ -323,9 +326,13 @@ def optimize_action(
         NonFiniteError: the objective is NaN or +inf at a scored action. ShapeError: it returns
             something other than one float per action.
     """
-    check_time_cap(time_cap_s)
+    time_cap_s = check_time_cap(time_cap_s)
     t0 = time.perf_counter()
     deadline = t0 + time_cap_s
+    if not callable(objective):
+        raise ConfigError(f"objective must be callable (actions (n, dim) -> values (n,)), got {objective!r}")
+    if not isinstance(box, ActionBox):
+        raise ConfigError(f"box must be an ActionBox, got {box!r}")
     opts = check_optimizer_options(
         box, grid_points=grid_points, n_random=n_random, n_starts=n_starts, max_iters=max_iters, lr=lr, tol=tol,
         generator=generator, candidates=candidates, patience=patience, halvings=halvings,
@@ -393,6 +400,10 @@ def optimize_action(
             lr *= 0.5
             patience, stall = patience_after_halving, 0
         if value_and_grad is None:
+            if not v.requires_grad:
+                raise ConfigError("the objective's values do not depend on the action through autograd (a constant, "
+                                  "or computed outside torch): gradient ascent needs a differentiable objective, or "
+                                  "one with value_and_grad(x) -> (values, gradients)")
             (g,) = torch.autograd.grad(v.sum(), u)  # ascent direction; starts are independent
         else:
             g = gx * span  # chain rule to the unit cube

@@ -71,6 +71,7 @@ class Strategy:
     # whether select() reads the belief; when not, a run may choose every action before its first
     # recording (the same actions: the generator is the only other input)
     adaptive: ClassVar[bool] = False
+    planned: ClassVar[bool] = False  # its actions spread over num_steps (no step past them)
 
     def __post_init__(self) -> None:
         if not isinstance(self.box, ActionBox):
@@ -85,9 +86,19 @@ class Strategy:
         self.num_steps = int(n)
 
     def select(self, step: int, belief: Gaussian, generator: torch.Generator) -> Selection:
-        """Next action at 1-based ``step`` given the current ``belief``."""
+        """Next action at 1-based ``step`` given the current ``belief``.
+
+        Raises:
+            ConfigError: ``step`` not an int >= 1, or, for a strategy that plans its actions over
+            ``num_steps`` (grid, frequency), a step past the plan.
+        """
         t0 = time.perf_counter()
-        if step <= 1:
+        if not (is_int(step) and step >= 1):
+            raise ConfigError(f"step must be an int >= 1 (1-based), got {step!r}")
+        if self.planned and step > self.num_steps:
+            raise ConfigError(f"the {self.name} strategy plans its actions over {self.num_steps} steps; step {step} "
+                              f"is past the plan (make it with num_steps >= {step})")
+        if step == 1:
             x = torch.tensor(self.first_action, dtype=torch.float64)
             return Selection(x, (time.perf_counter() - t0) * 1e3)
         return self._select(step, belief, generator, t0)
@@ -110,6 +121,7 @@ class GridStrategy(Strategy):
     """A grid of ``num_steps - 1`` (rounded up to a rectangle) points visited in serpentine order."""
 
     name: str = field(default="grid", init=False)
+    planned: ClassVar[bool] = True
 
     def points(self) -> torch.Tensor:
         n = max(1, self.num_steps - 1)
@@ -137,6 +149,7 @@ class FrequencyStrategy(Strategy):
     """Frequency increasing linearly from the box's low to high end over steps 2..num_steps; φ = 0."""
 
     name: str = field(default="frequency", init=False)
+    planned: ClassVar[bool] = True
 
     def _select(self, step, belief, generator, t0):
         n = max(1, self.num_steps - 1)
@@ -160,7 +173,7 @@ class ActiveStrategy(Strategy):
 
     def __post_init__(self):
         super().__post_init__()
-        check_time_cap(self.time_cap_s)  # here, not only in the search: _select passes what is left of it
+        self.time_cap_s = check_time_cap(self.time_cap_s)  # here, not only in the search: _select passes what is left of it
         params = getattr(self.gp, "params", None)
         if not (hasattr(params, "lengthscale") and hasattr(self.gp, "input_dim")
                 and (self.objective_factory is not None or hasattr(self.gp, "partial_moments"))):

@@ -27,7 +27,7 @@ import torch
 
 from .. import __version__
 from ..active import ActionBox, InformationObjective, make_strategy
-from ..checks import check_seed, is_finite_real, is_int, to_numpy
+from ..checks import check_seed, is_finite_real, is_int, real_scalar, to_numpy
 from ..errors import (
     ConfigError,
     InsufficientDataError,
@@ -800,9 +800,9 @@ def _check_viscosity(v) -> float:
     from ..sim.bottle import VISCOSITY_DOMAIN_CST
 
     try:
-        v = float(v)
-    except (TypeError, ValueError) as exc:
-        raise OutOfDomainError(f"viscosity must be a number in cSt, got {v!r}") from exc
+        v = real_scalar(v, "viscosity (cSt)")  # a number: not a bool or a string
+    except ShapeError as exc:
+        raise OutOfDomainError(f"viscosity must be one number in cSt, got {v!r}") from exc
     if not math.isfinite(v) or v <= 0:
         raise OutOfDomainError(f"viscosity must be a finite value > 0 cSt, got {v}")
     lo, hi = VISCOSITY_DOMAIN_CST
@@ -813,12 +813,15 @@ def _check_viscosity(v) -> float:
 
 
 def _check_prior(prior) -> tuple[float, float]:
+    bad = ConfigError(f"prior must be (mean, variance): two real numbers, got {prior!r}")
+    if isinstance(prior, str | bytes | dict) or not hasattr(prior, "__len__"):
+        raise bad  # a string or a mapping would be read item by item
     try:
         if len(prior) != 2:
             raise ValueError("not two values")
-        m, v = float(prior[0]), float(prior[1])
-    except (TypeError, ValueError, IndexError) as exc:
-        raise ConfigError(f"prior must be (mean, variance) numbers, got {prior!r}") from exc
+        m, v = (real_scalar(prior[i], f"prior {('mean', 'variance')[i]}", ConfigError) for i in range(2))
+    except (TypeError, ValueError, IndexError) as exc:  # ConfigError and ShapeError are ValueErrors
+        raise bad from exc
     if not (math.isfinite(m) and math.isfinite(v)) or v <= 0:
         raise ConfigError(f"prior must have a finite mean and a variance > 0, got mean={m}, variance={v}")
     lo, hi = PRIOR_MEAN_RANGE
@@ -827,6 +830,25 @@ def _check_prior(prior) -> tuple[float, float]:
     if v > PRIOR_VAR_MAX:
         raise ConfigError(f"prior variance must be at most {PRIOR_VAR_MAX:g} (log10 cSt)², got {v:g}")
     return m, v
+
+
+def warn_if_outside_domain(mean: float, step: int) -> bool:
+    """Warn (:class:`~bayesense.errors.ExtrapolationWarning`) when a belief's mean leaves the θ range
+    the rig and the prior cover (:data:`PRIOR_MEAN_RANGE`, 0.1 … 10000 cSt). The model was trained on
+    0 … 3.08; far beyond it the observations are unlike any it has seen, the likelihood is an
+    extrapolation and a narrow interval there means nothing. Returns whether it warned."""
+    lo, hi = PRIOR_MEAN_RANGE
+    if lo <= mean <= hi:
+        return False
+    import warnings
+
+    from ..errors import ExtrapolationWarning
+
+    warnings.warn(f"step {step}: the belief's mean {mean:.3g} log10 cSt ({10 ** min(mean, 300):.3g} cSt) lies "
+                  f"outside [{lo:g}, {hi:g}] (0.1 … 10000 cSt), the range the rig and model cover: the observations "
+                  "are unlike the trained liquids' and the estimate is an extrapolation", ExtrapolationWarning,
+                  stacklevel=3)
+    return True
 
 
 def _check_steps(steps) -> int:
@@ -1013,6 +1035,7 @@ def check_liquid(viscosity_cst: float, density_kg_m3: float | None = None, rig=N
     """
     from ..sim.bottle import BottleRig, Liquid, _check_fits, liquid_from_viscosity
 
+    viscosity_cst = _check_viscosity(viscosity_cst)
     if density_kg_m3 is None:
         liquid = liquid_from_viscosity(viscosity_cst)
     else:
@@ -1064,6 +1087,7 @@ def estimate_from_file(gp: GP, path, *, prior=PRIOR, on_step=None, columns=None)
                             "normalized over 1.35–2.9 Hz (each in [0, 1], a row summing to 1)")
     rb = RunBelief(gp, (pm, pv))
     records = []
+    warned = False
     for i in range(actions.shape[0]):
         x = torch.as_tensor(actions[i], dtype=torch.float64)
         y = model_observation(gp, feats[i], actions[i])
@@ -1073,6 +1097,8 @@ def estimate_from_file(gp: GP, path, *, prior=PRIOR, on_step=None, columns=None)
         r = StepRecord(i + 1, float(x[0]), float(x[1]), float(belief.mean[0]), float(belief.cov[0, 0]),
                        0.0, (time.perf_counter() - t0) * 1e3, None, ll)
         records.append(r)
+        if not warned:  # once per file: the first step that leaves the range
+            warned = warn_if_outside_domain(r.mean, r.step)
         if on_step:
             on_step(r)
     return RunResult("logged", None, (pm, pv), records, None)
