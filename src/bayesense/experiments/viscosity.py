@@ -389,9 +389,16 @@ def check_band_powers(y: np.ndarray, name: str = "observation") -> None:
     :data:`BAND_SUM_TOL`, as a feature table's rows must).
 
     Raises:
+        ShapeError: not real numbers, or not a vector ``(E,)`` or rows ``(n, E)`` (the paper: E = 11).
         NonFiniteError: NaN/inf. OutOfDomainError: a value outside [0, 1], a row of zeros, or a
             row whose sum is not 1.
     """
+    from ..checks import real_array
+
+    y = real_array(y, name)
+    if y.ndim not in (1, 2) or y.shape[-1] < 2:
+        raise ShapeError(f"{name} must be band powers, a vector ({N_FEATURES},) or rows (n, {N_FEATURES}); got shape "
+                         f"{y.shape}")
     if not np.isfinite(y).all():
         raise NonFiniteError(f"{name} holds NaN/inf values; {N_FEATURES} finite feature values are required")
     if not ((y >= 0).all() and (y <= 1 + BAND_POWER_TOL).all()):
