@@ -198,6 +198,14 @@ class SoftRobotEstimator:
                 ``sensor_domain_v`` (the training range widened by its span on each side).
             ShapeError: an array that is not a single value.
             NonFiniteError: NaN/inf.
+
+        Warns:
+            NumericalWarning: vai-pf only, when the particle weights collapse onto about one particle
+            (an implausible reading); that step is a regularized one (Musso, Oudjane & Le Gland 2001),
+            so the variance stays > 0.
+
+        The estimate's ``variance`` is NaN for ``polyfit`` and ``rnn``, which give no uncertainty
+        (their ``sd`` and ``interval95()`` are NaN too); see ``softrobot.PROBABILISTIC``.
         """
         u = pressure_kpa if type(pressure_kpa) is float else self._to_float(pressure_kpa, "pressure_kpa")
         y = sensor_v if type(sensor_v) is float else self._to_float(sensor_v, "sensor_v")

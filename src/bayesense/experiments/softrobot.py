@@ -435,6 +435,13 @@ def _check_models(models) -> None:
         raise ConfigError(f"models must be a SoftRobotModels (load_models or train_models), got {models!r}"[:300])
 
 
+def _check_progress(progress, what: str = "1 per unit of work") -> None:
+    """``progress`` must be a callable or None; refused before any work (it is first called after some)."""
+    if progress is not None and not callable(progress):
+        raise ConfigError(f"progress must be a callable (called with {what}) or None, got "
+                          f"{type(progress).__name__}: {progress!r}"[:300])
+
+
 def _pf_seed(seed: int, k: int) -> int:
     """The particle filter's stream ``seed * 1000 + k`` (kept within a generator's 63-bit range)."""
     return (int(seed) * 1000 + k) % (MAX_SEED + 1)
@@ -502,6 +509,7 @@ def train_models(seed: int = 0, config: TrainConfig | None = None,
         :class:`SoftRobotModels` with ``info`` holding timings and held-out accuracies.
     """
     cfg = TrainConfig() if config is None else config
+    _check_progress(progress, "a short description of each stage")
     say = progress or (lambda s: None)
     if isinstance(seed, bool) or not isinstance(seed, int | np.integer):
         raise ConfigError(f"seed must be an integer, got {seed!r}")
@@ -780,7 +788,8 @@ def _load_dir(d: Path) -> SoftRobotModels:
             raise ModelFileError(f"{p}: checksum does not match {MANIFEST}; the file is corrupt or was replaced")
         paths[k] = p
     try:
-        cfg = DBNConfig.from_json(manifest.get("dbn_config") or {})
+        dbn = manifest.get("dbn_config")
+        cfg = DBNConfig.from_json({} if dbn is None else dbn)  # unknown keys and non-objects refused
     except (TypeError, ConfigError) as exc:
         raise ModelFileError(f"{mpath}: invalid dbn_config ({exc})") from exc
     info = _check_info(manifest.get("info") or {}, mpath)
@@ -848,6 +857,7 @@ def load_models(path=None, *, progress: Callable[[str], None] | None = None) -> 
     Raises:
         ModelFileError: the folder is missing, incomplete, corrupt or for another experiment.
     """
+    _check_progress(progress, "a short description of each training stage")
     if path is not None:
         if not isinstance(path, str | os.PathLike):
             raise ModelFileError(f"a model folder is a path (str or os.PathLike), got {type(path).__name__}: {path!r}"[:300])
@@ -1079,6 +1089,7 @@ def calibrate_dbn(models: SoftRobotModels, seed: int, cfg: CalibrationConfig | N
         raise ConfigError(f"cfg must be a CalibrationConfig, got {cfg!r}")
     if camera_sd_deg is not None and not (is_finite_real(camera_sd_deg) and camera_sd_deg > 0):
         raise ConfigError(f"camera_sd_deg must be a finite sd > 0 deg (or None: estimated), got {camera_sd_deg!r}")
+    _check_progress(progress, "1 after every calibration run")
     adv = progress or (lambda n=1: None)
     signals = calibration_signals(seed, n=cfg.runs, duration_s=cfg.duration_s)
     # start from the models as learned (whatever an earlier calibration chose is not reused)
@@ -1207,6 +1218,7 @@ def evaluate(models: SoftRobotModels, signals: dict[str, tuple[np.ndarray, float
     seeds = [check_seed(sd) for sd in seed_list]
     if config is not None and not isinstance(config, DBNConfig):
         raise ConfigError(f"config must be a DBNConfig or None (the models' own), got {config!r}")
+    _check_progress(progress, "1 after every (signal, seed, method)")
     adv = progress or (lambda n=1: None)
     results: dict = {m: {s: [] for s in signals} for m in methods}
     runs: dict = {s: [] for s in signals}
@@ -1251,12 +1263,16 @@ def run_methods(models: SoftRobotModels, pressure_kpa, sensor_v, methods: Sequen
         OutOfDomainError: a pressure outside the models' trained range (refused, not clipped, as
         :func:`evaluate`, :func:`filter_log` and ``SoftRobotEstimator.step`` refuse it), or a
         sensor voltage outside :attr:`SoftRobotModels.sensor_domain_v`.
-        ShapeError / NonFiniteError / ConfigError: a malformed record or option.
+        ShapeError / NonFiniteError / ConfigError: a malformed record or option (a ``config`` that
+        is not a DBNConfig, a ``progress`` that is not callable), all before the first method runs.
     """
     _check_models(models)
     methods = _check_methods(methods)
     seed = check_seed(seed)
     validate_record(pressure_kpa, sensor_v)
+    if config is not None and not isinstance(config, DBNConfig):
+        raise ConfigError(f"config must be a DBNConfig or None (the models' own), got {config!r}")
+    _check_progress(progress, "1 after every method")
     # the trained pressure range and the sensor domain: each estimator's run() checks them (make_estimator
     # gives it the models' ranges), before its first step
     adv = progress or (lambda n=1: None)
@@ -1312,6 +1328,7 @@ def filter_log(models: SoftRobotModels, record: Record, methods: Sequence[str] =
     check_seed(seed)
     if not isinstance(record, Record):
         raise ConfigError(f"record must be a softrobot_data.Record (read_log), got {type(record).__name__}")
+    _check_progress(progress, "1 after every method")
     require_rate_match(record, models.info.get("sample_rate_hz", SAMPLE_RATE_HZ))
     check_pressure_range(record, *models.pressure_range_kpa)
     check_sensor_column(record, models.sensor_domain_v)
@@ -1476,6 +1493,7 @@ def run_benchmark(models: SoftRobotModels, cfg: BenchmarkConfig | None = None, s
     seed = check_seed(seed)
     if int(seed) + cfg.seeds - 1 > MAX_SEED:
         raise ConfigError(f"seed {seed} + {cfg.seeds} seeds runs past 2**63 - 1")
+    _check_progress(progress, "1 after every (signal, seed, method)")
     t0 = time.perf_counter()
     signals = cfg.signals()
     seeds = [int(seed) + k for k in range(cfg.seeds)]

@@ -269,10 +269,12 @@ def read_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColumns | Non
     Raises:
         DataFileError: missing file or column, empty file, a non-numeric, empty or NaN/inf cell
             (naming its row and column), a time step off the rate, too few rows.
-        ConfigError: a rate that is not a finite number > 0.
+        ConfigError: a rate that is not a finite real number > 0 Hz (a bool, a numeric string, NaN,
+            0 are refused), before the file is read.
     """
     from ..tables import check_rate, numeric_column, read_table, require_columns
 
+    rate_hz = _check_rate_hz(rate_hz)  # an option error before the file is read
     cols = LogColumns() if columns is None else columns
     if not isinstance(cols, LogColumns):
         raise ConfigError(f"columns must be a LogColumns, got {columns!r}")
@@ -299,10 +301,19 @@ def read_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColumns | Non
     return Record(u, y, x, 1.0 / float(rate), Path(path), lines)
 
 
+def _check_rate_hz(rate_hz) -> float:
+    """The sample rate as a float: a real number of Hz, finite and > 0 (not a bool, a string or an array)."""
+    if not (is_finite_real(rate_hz) and float(rate_hz) > 0):
+        raise ConfigError(f"rate_hz must be a finite real number of Hz > 0 (e.g. 25.0; not a bool or a "
+                          f"string), got {type(rate_hz).__name__}: {rate_hz!r}"[:300])
+    return float(rate_hz)
+
+
 def read_training_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColumns | None = None,
                       valid_fraction: float = VALID_FRACTION) -> TrainingData:
     """A user's training log (:func:`read_log` with the angle column) split by :func:`split_record`."""
     cols = columns or LogColumns()
+    rate_hz = _check_rate_hz(rate_hz)
     f = _check_valid_fraction(valid_fraction)  # an option error before the file is read
     rec = read_log(path, rate_hz=rate_hz, columns=cols, angle="required", min_rows=MIN_TRAIN_ROWS)
     return split_record(rec, f, {"kind": "file", "path": str(path), "columns": cols.to_json(),
@@ -354,6 +365,11 @@ def write_log(path, record: Record, columns: LogColumns | None = None, source: s
     Columns: time (``i * dt_s``), pressure, sensor and, when the record has them, the angle labels.
     The file carries bayesense's marker (:func:`bayesense.tables.write_table`; ``source``: what wrote it).
     """
+    if not all(hasattr(record, a) for a in ("time_s", "pressure_kpa", "sensor_v", "camera_deg")):
+        raise ConfigError(f"write_log(path, record): record must be a Record (read_log, simulated_log), got "
+                          f"{type(record).__name__}: {record!r}"[:300])
+    if columns is not None and not isinstance(columns, LogColumns):
+        raise ConfigError(f"columns must be a LogColumns, got {columns!r}"[:300])
     cols = columns or LogColumns()
     data = {cols.time: record.time_s, cols.pressure: record.pressure_kpa, cols.sensor: record.sensor_v}
     if record.camera_deg is not None:

@@ -42,12 +42,33 @@ Eq. 12 filter (``DBNConfig.eq12()``). The sensor model is unchanged.
 Noise: process noise from the actuator GP's predictive variance, measurement noise from the sensor
 GP's predictive variance (paper Eq. 19–20), Joseph-form update (the filter core). For the PF the
 CVAE decoders' samples and likelihoods play those roles.
+
+**No uncertainty (polyfit, rnn).** These two give a point estimate only: ``Estimate.var`` is
+``None`` and a stream's ``step`` returns ``(mean, None)``. :class:`bayesense.api.SoftRobotEstimator`,
+whose ``Estimate.variance`` is always a float, reports ``variance = nan`` for them, so its ``sd`` and
+``interval95()`` are NaN too: a sentinel for "this method has no uncertainty", not a numerical
+failure (check ``method in PROBABILISTIC`` before using an interval).
+
+**Weight collapse (vai-pf).** When a sensor reading is very unlikely under every predicted angle
+(far more than its noise from all of them: a jump of the reading, another sensor or unit), the
+weights fall onto a handful of particles; with an effective sample size below
+:data:`ESS_COLLAPSE` the weighted variance is ~0 (exactly 0 once the others underflow), a 95 %
+interval of zero width that says nothing about the posterior. Such a step is replaced by the
+regularized particle filter's (Musso, Oudjane & Le Gland 2001): the reported variance is that of
+the weighted particles smoothed by a Gaussian kernel of covariance :math:`h^2 S` (:math:`S` the
+predictive cloud's covariance, :math:`h` Silverman's bandwidth for the ESS), the resampled particles
+are roughened by draws from that kernel, and a :class:`~bayesense.errors.NumericalWarning` says so
+(per step from a stream, once per record from :meth:`Estimator.run`). The mean is unchanged. On
+the benchmark's signals the ESS stays above 2 (smallest seen ~3 of 1000 particles), so this never
+acts there.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
+import warnings
 from collections.abc import Callable
 from dataclasses import dataclass
 
@@ -55,13 +76,21 @@ import numpy as np
 import torch
 
 from ..checks import as_int, check_seed, is_finite_real, is_real, real_array
-from ..errors import ConfigError, InsufficientDataError, NonFiniteError, OutOfDomainError, ShapeError
+from ..errors import (
+    ConfigError,
+    InsufficientDataError,
+    NonFiniteError,
+    NumericalWarning,
+    OutOfDomainError,
+    ShapeError,
+)
 from ..filters import GPConditional, Linearization, Linearized, StateSpaceModel, step
 from ..filters.particle import ParticleBelief, pf_step
 from ..filters.resampling import get_resampler
 from ..gaussian import Gaussian
 
 __all__ = [
+    "ESS_COLLAPSE",
     "METHODS",
     "PROBABILISTIC",
     "SENSOR_MV_PER_V",
@@ -81,6 +110,9 @@ METHODS = ("polyfit", "ss-ekf", "rnn", "gpr-dbn", "gpr-ekf", "vai-pf")
 PROBABILISTIC = ("ss-ekf", "gpr-dbn", "gpr-ekf", "vai-pf")
 MAX_PARTICLES = 1_000_000  # 12 MB of float32 states a step; more is a typo, not a filter
 SENSOR_MV_PER_V = 1e3  # the models work in mV: sensor voltages are ~24-30 mV with ~20 uV noise
+# vai-pf: fewer effective particles than this after weighting is a collapse of the weights (module
+# docstring, "Weight collapse"); on the benchmark's signals the smallest ESS seen is ~3 of 1000
+ESS_COLLAPSE = 2.0
 _F64 = torch.float64
 _F32 = torch.float32
 
@@ -95,7 +127,7 @@ class Estimate:
     Attributes:
         method: estimator name.
         mean: ``(T,)`` estimated angle (deg).
-        var: ``(T,)`` variance of the estimate (deg²), or ``None`` (no uncertainty).
+        var: ``(T,)`` variance of the estimate (deg²), or ``None`` (no uncertainty: polyfit, rnn).
         step_ms: ``(T,)`` wall-clock time of each streaming step (ms).
     """
 
@@ -118,7 +150,8 @@ class Estimate:
 class Stream:
     """A streaming estimator: ``step(u_t, y_t) -> (mean, var)`` once per 25 Hz sample.
 
-    ``var`` is ``None`` for estimators without uncertainty. Made by :meth:`Estimator.stream`.
+    ``var`` is ``None`` for estimators without uncertainty (polyfit, rnn; ``SoftRobotEstimator``
+    reports it as NaN). Made by :meth:`Estimator.stream`.
     """
 
     def step(self, pressure_kpa: float, sensor_v: float) -> tuple[float, float | None]:  # pragma: no cover
@@ -156,12 +189,19 @@ class Estimator:
             ShapeError, NonFiniteError, InsufficientDataError: a malformed record.
             OutOfDomainError: a pressure outside :attr:`pressure_range_kpa` or a voltage outside
                 :attr:`sensor_domain_v` (refused, not clipped).
+
+        Warns:
+            NumericalWarning: vai-pf only, once per record, when the particle weights collapsed at
+                some samples (module docstring, "Weight collapse"; those samples' variance is the
+                regularized filter's).
         """
         u, y = validate_record(pressure_kpa, sensor_v)
         if self.pressure_range_kpa is not None:
             check_trained_range(u, self.pressure_range_kpa, "pressure_kpa")
         check_sensor_domain(y, self.sensor_domain_v, "sensor_v")
         s = self.stream()
+        if hasattr(s, "warn_each"):  # vai-pf: one warning for the record, not one per collapsed step
+            s.warn_each = False
         T = u.size
         mean = np.empty(T)
         var = np.empty(T) if self.probabilistic else None
@@ -174,6 +214,8 @@ class Estimator:
             mean[t] = m
             if var is not None:
                 var[t] = v
+        if getattr(s, "collapses", None):
+            warnings.warn(collapse_message(s.collapses, s.belief.num_particles), NumericalWarning, stacklevel=2)
         return Estimate(self.name, mean, var, ms)
 
 
@@ -306,8 +348,12 @@ class DBNConfig:
     def from_json(cls, d: dict) -> DBNConfig:
         if not isinstance(d, dict):
             raise ConfigError(f"a DBNConfig is read from a JSON object (a dict), got {type(d).__name__}")
-        names = set(cls().__dict__)
-        return cls(**{k: v for k, v in d.items() if k in names})
+        names = list(cls().__dict__)
+        unknown = [k for k in d if k not in names]
+        if unknown:  # a typo ("num_particle") would otherwise be dropped and the default used silently
+            raise ConfigError(f"unknown DBNConfig key(s) {', '.join(repr(k) for k in unknown)}; expected only "
+                              f"{', '.join(names)}")
+        return cls(**d)
 
 
 class OffsetActuatorTransition:
@@ -549,6 +595,7 @@ class CVAEActuatorTransition:
                  jitter_deg: float = 0.0):
         self.kernel = actuator_cvae.decoder_kernel()
         self.jitter = float(jitter_deg)
+        self.last: torch.Tensor | None = None  # the particles of the last sample() call
         self.with_offset = bool(with_offset)
         self.increment = bool(increment)
         self.dim = 3 if with_offset else 2
@@ -570,7 +617,8 @@ class CVAEActuatorTransition:
         if self.with_offset:
             eta = torch.randn(x[..., 2:3].shape, generator=generator, dtype=x.dtype)
             parts.append(x[..., 2:3] + self.walk_sd * eta)
-        return torch.cat(parts, dim=-1)
+        self.last = torch.cat(parts, dim=-1)  # the predictive cloud, read by VaI+PF's collapse repair
+        return self.last
 
 
 class CVAESensorObservation:
@@ -615,6 +663,14 @@ class CVAESensorObservation:
 
 
 class _PFStream(Stream):
+    """VaI+PF one sample at a time; repairs a collapse of the weights (module docstring, "Weight collapse").
+
+    Attributes:
+        collapses: ``[(t, ess), ...]``, the 0-based steps whose weights collapsed and their ESS.
+        warn_each: emit a :class:`~bayesense.errors.NumericalWarning` at every collapsed step
+            (:meth:`Estimator.run` turns it off and warns once per record instead).
+    """
+
     def __init__(self, model: StateSpaceModel, initial: ParticleBelief, generator: torch.Generator,
                  config: DBNConfig):
         self.model = model
@@ -626,7 +682,9 @@ class _PFStream(Stream):
         self.u1 = 0.0
         self.u2 = 0.0
         self.y1 = math.nan
-        self.last = None  # the last PFStep (for figures)
+        self.last = None  # the last PFStep (for figures; after a collapse, the repaired one)
+        self.collapses: list[tuple[int, float]] = []
+        self.warn_each = True
         m = initial.mean()
         v = initial.cov()
         self._out = (float(m[0]), float(v[0, 0]))
@@ -636,8 +694,16 @@ class _PFStream(Stream):
         if self.t > 0:
             inputs = torch.tensor([self.u1, self.u2, self.y1], dtype=_F32)
             y = torch.tensor([y_mv], dtype=_F32)
-            s = pf_step(self.belief, self.model, inputs, y, generator=self.generator, resample=self.resample,
+            prev = self.belief
+            s = pf_step(prev, self.model, inputs, y, generator=self.generator, resample=self.resample,
                         ess_threshold=self.ess_threshold)
+            ess = float(s.ess)
+            if ess < ESS_COLLAPSE:
+                s = self._regularize(prev, s, ess)
+                self.collapses.append((self.t, ess))
+                if self.warn_each:
+                    warnings.warn(collapse_message(self.collapses, prev.num_particles, self.t, sensor_v,
+                                                   float(s.log_likelihood)), NumericalWarning, stacklevel=3)
             self.belief = s.belief
             self.last = s
             self._out = (float(s.mean[0]), float(s.cov[0, 0]))
@@ -645,9 +711,56 @@ class _PFStream(Stream):
         self.t += 1
         return self._out
 
+    def _regularize(self, prev: ParticleBelief, s, ess: float):
+        r"""The regularized PF's step (Musso, Oudjane & Le Gland 2001) in place of a collapsed one.
+
+        The posterior is the weighted particles smoothed by a Gaussian kernel of covariance
+        :math:`h^2 S`, with :math:`S` the covariance of the predictive cloud (the propagated
+        particles under the previous weights: the weighted one is ~0 here) and Silverman's bandwidth
+        :math:`h = (4 / ((n + 2)\,\mathrm{ESS}))^{1/(n+4)}`. Its covariance, the weighted one plus
+        :math:`h^2 S`, is reported; resampled particles are roughened by draws from the kernel (left
+        as they are when ``ess_threshold = 0`` asked for no resampling).
+        """
+        pred = getattr(self.model.transition, "last", None)
+        if pred is None or pred.shape != prev.particles.shape:  # pragma: no cover - our own transition sets it
+            return s
+        S = ParticleBelief(pred, prev.log_weights).cov()  # (n, n)
+        n = S.shape[-1]
+        h2 = (4.0 / ((n + 2) * max(ess, 1.0))) ** (2.0 / (n + 4))
+        K = h2 * S
+        belief = s.belief
+        if bool(s.resampled):
+            lam, V = torch.linalg.eigh(K.to(_F64))
+            L = (V * lam.clamp_min(0.0).sqrt()).to(pred.dtype)  # K = L L^T
+            eps = torch.randn(belief.particles.shape, generator=self.generator, dtype=pred.dtype)
+            belief = ParticleBelief(belief.particles + eps @ L.T, belief.log_weights)
+        return dataclasses.replace(s, belief=belief, cov=s.cov + K)
+
+
+def collapse_message(collapses: list[tuple[int, float]], num_particles: int, t: int | None = None,
+                     sensor_v: float | None = None, log_lik: float | None = None) -> str:
+    """Why vai-pf warns of a weight collapse, and what it did (one step, or a record's summary)."""
+    if t is not None:
+        where = (f"vai-pf, sample {t} (0-based): the particle weights collapsed onto {collapses[-1][1]:.3g} "
+                 f"effective particle(s) of {num_particles} (sensor {sensor_v:.6g} V, log-likelihood of the "
+                 f"reading {log_lik:.4g} nats)")
+    else:
+        steps = ", ".join(str(k) for k, _ in collapses[:5]) + (", ..." if len(collapses) > 5 else "")
+        where = (f"vai-pf: the particle weights collapsed (effective sample size < {ESS_COLLAPSE:g} of "
+                 f"{num_particles}) at {len(collapses)} sample(s) of the record (0-based {steps}; smallest ESS "
+                 f"{min(e for _, e in collapses):.3g})")
+    return (f"{where}; the weighted spread of so few particles is no estimate of the posterior's "
+            "(it is ~0), so the variance reported there is the regularized particle filter's (the weighted "
+            "particles smoothed by a kernel of the predictive spread) and the resampled particles were "
+            "roughened. Usually a sensor reading the models find implausible (a jump, another sensor or "
+            "unit), or too few particles (DBNConfig.num_particles)")
+
 
 class VaIPF(Estimator):
     """VaI+PF: particle filter (paper Algorithm 1) with the CVAE actuator and sensor models.
+
+    A step whose weights collapse (ESS < :data:`ESS_COLLAPSE`) is regularized and warned of
+    (:class:`~bayesense.errors.NumericalWarning`; module docstring, "Weight collapse").
 
     Args:
         actuator_cvae, sensor_cvae: the two CVAEs. config: :class:`DBNConfig`.
