@@ -394,8 +394,9 @@ def test_y_of_shape_n_is_one_output():
 def test_numpy_and_torch_inputs_give_identical_fits():
     X, Y, Xs = make_data(30, 2, 2, seed=53)
     for kind in ("exact", "fitc"):
-        a = fit_gp(X, Y, kind, num_inducing=8, max_rounds=3, seed=1)
-        b = fit_gp(X.numpy(), Y.numpy(), kind, num_inducing=8, max_rounds=3, seed=1)
+        sparse = {} if kind == "exact" else {"num_inducing": 8}
+        a = fit_gp(X, Y, kind, max_rounds=3, seed=1, **sparse)
+        b = fit_gp(X.numpy(), Y.numpy(), kind, max_rounds=3, seed=1, **sparse)
         for name in ("support", "beta", "B", "lengthscale", "signal_var", "noise_var", "mean_const"):
             assert torch.equal(getattr(a.params, name), getattr(b.params, name)), name
         assert torch.equal(a.predict(Xs)[0], b.predict(Xs.numpy())[0])
@@ -450,7 +451,8 @@ def test_fit_recovers_the_noise_variance_and_improves_the_lml(kind):
 def test_fit_report_fields_and_early_stopping(kind):
     N, Nv = 120, 40
     X, Y, Xv, Yv = _noisy_problem(N, Nv, 0.04, seed=1)
-    gp = fit_gp(X, Y, kind, num_inducing=12, validation=(Xv, Yv), patience=1, iters_per_round=3, max_rounds=30)
+    sparse = {} if kind == "exact" else {"num_inducing": 12}
+    gp = fit_gp(X, Y, kind, validation=(Xv, Yv), patience=1, iters_per_round=3, max_rounds=30, **sparse)
     r = gp.report
     assert (r.kind, r.num_train, r.num_valid) == (kind, N, Nv)
     assert r.seconds > 0 and len(r.history) >= 1

@@ -32,8 +32,15 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 import torch
 
-from ..checks import as_int, is_int, is_real
-from ..errors import ConfigError, InsufficientDataError, NonFiniteError, OutOfDomainError, ShapeError
+from ..checks import as_int, check_seed, is_int, is_real, real_array, real_scalar
+from ..errors import (
+    ConfigError,
+    InsufficientDataError,
+    NonFiniteError,
+    NotPSDError,
+    OutOfDomainError,
+    ShapeError,
+)
 from ..gaussian import DEFAULT_DTYPE, as_tensor, check_finite, cholesky
 from .cloud import plan_cloud
 from .kernels import se_kernel, se_kernel_vec
@@ -61,6 +68,22 @@ class GPHyper:
     noise_var: torch.Tensor
     mean_const: torch.Tensor
 
+    def __post_init__(self):
+        """Checked like :meth:`create` (tensors of real numbers, finite, lengthscales and signal
+        variance > 0, noise >= 0); build from numbers or arrays with :meth:`create`."""
+        _check_hyper_types(self)
+        _check_hyper_values(self)
+
+    @classmethod
+    def _unchecked(cls, lengthscale, signal_var, noise_var, mean_const) -> GPHyper:
+        """No checks: the optimizer's trial points inside a fit (a line search may try an overflowing
+        step, which must give a non-finite objective, not an exception)."""
+        h = object.__new__(cls)
+        for name, v in (("lengthscale", lengthscale), ("signal_var", signal_var), ("noise_var", noise_var),
+                        ("mean_const", mean_const)):
+            object.__setattr__(h, name, v)
+        return h
+
     @classmethod
     def create(cls, lengthscale, signal_var, noise_var, mean_const=None, num_outputs: int = 1):
         """Build from numbers or arrays, checked: lengthscales and signal variance > 0, noise >= 0, all finite."""
@@ -74,20 +97,33 @@ class GPHyper:
         if ls.dim() > 1 or ls.numel() == 0 or sv.numel() != 1 or nv.numel() != 1:  # mean_const is flattened, as before
             raise ShapeError(f"GPHyper needs lengthscale (D,), scalar signal_var and noise_var, mean_const (E,); got "
                              f"{tuple(ls.shape)}, {tuple(sv.shape)}, {tuple(nv.shape)}, {tuple(mc.shape)}")
-        hyp = cls(ls.reshape(-1), sv.reshape(()), nv.reshape(()), mc.reshape(-1))
-        _check_hyper_values(hyp)
-        return hyp
+        return cls(ls.reshape(-1), sv.reshape(()), nv.reshape(()), mc.reshape(-1))
+
+
+def _check_hyper_types(h: GPHyper) -> None:
+    for name in ("lengthscale", "signal_var", "noise_var", "mean_const"):
+        v = getattr(h, name)
+        if not isinstance(v, torch.Tensor) or v.dtype == torch.bool or v.is_complex():
+            what = f"a tensor of {v.dtype}" if isinstance(v, torch.Tensor) else type(v).__name__
+            raise ShapeError(f"GPHyper.{name} must be a tensor of real numbers, got {what} (GPHyper.create takes "
+                             "numbers and arrays)")
+    if h.lengthscale.dim() > 1 or h.lengthscale.numel() == 0 or h.signal_var.numel() != 1 or \
+            h.noise_var.numel() != 1 or h.mean_const.dim() > 1:
+        raise ShapeError(f"GPHyper needs lengthscale (D,), scalar signal_var and noise_var, mean_const (E,); got "
+                         f"{tuple(h.lengthscale.shape)}, {tuple(h.signal_var.shape)}, {tuple(h.noise_var.shape)}, "
+                         f"{tuple(h.mean_const.shape)}")
 
 
 def _check_hyper_values(h: GPHyper) -> None:
+    ls, sv, nv = h.lengthscale.detach(), h.signal_var.detach(), h.noise_var.detach()
     for name in ("lengthscale", "signal_var", "noise_var", "mean_const"):
-        check_finite(getattr(h, name), name)
-    if not bool((h.lengthscale > 0).all()):
-        raise OutOfDomainError(f"lengthscales must be > 0; got {h.lengthscale.tolist()}")
-    if not float(h.signal_var) > 0:
-        raise OutOfDomainError(f"signal_var must be > 0; got {float(h.signal_var)}")
-    if not float(h.noise_var) >= 0:
-        raise OutOfDomainError(f"noise_var must be >= 0; got {float(h.noise_var)}")
+        check_finite(getattr(h, name).detach(), name)
+    if not bool((ls > 0).all()):
+        raise OutOfDomainError(f"lengthscales must be > 0; got {ls.tolist()}")
+    if not float(sv) > 0:
+        raise OutOfDomainError(f"signal_var must be > 0; got {float(sv)}")
+    if not float(nv) >= 0:
+        raise OutOfDomainError(f"noise_var must be >= 0; got {float(nv)}")
 
 
 def _check_hyper_shapes(h, D: int, E: int) -> None:
@@ -143,6 +179,135 @@ class GPParams:
     @property
     def num_support(self) -> int:
         return self.support.shape[0]
+
+
+PARAM_TENSORS = ("support", "beta", "B", "lengthscale", "signal_var", "noise_var", "mean_const")
+PARAM_DTYPES = (torch.float32, torch.float64)
+B_PSD_RTOL = 1e-5  # fitted models: smallest eigenvalue of B >= -2e-8 x the largest (rounding); -1e-5 refused
+_CHECKED = "_bayesense_checked"  # set on a GPParams whose shapes and values passed (it is frozen)
+
+
+def check_param_tensors(kind, tensors: dict, strict: bool = False) -> dict[str, torch.Tensor]:
+    """The predictive form's kind, tensor types and shapes (cheap); returns the tensors as float64.
+
+    ``strict`` (a model file): ``lengthscale`` ``(D,)``, ``mean_const`` ``(E,)``, 0-d variances;
+    otherwise also the broadcasting shapes :func:`build_params` keeps from a hyperparameter
+    (``lengthscale`` ``(1,)``, ``mean_const`` ``(1,)`` or ``()``, variances of one value).
+
+    Raises:
+        ConfigError: unknown kind. ShapeError: a tensor that is not a float32/float64 torch tensor,
+        or shapes that do not fit together.
+    """
+    if kind not in KINDS:
+        raise ConfigError(f"unknown GP kind {kind!r}; expected one of {KINDS}")
+    for name in PARAM_TENSORS:
+        v = tensors[name]
+        if not isinstance(v, torch.Tensor):
+            raise ShapeError(f"the GP's {name} must be a torch tensor (float64), got {type(v).__name__}")
+        if v.dtype not in PARAM_DTYPES:
+            raise ShapeError(f"the GP's {name} must hold float32 or float64 values, got {v.dtype}")
+    t = {k: tensors[k].to(torch.float64) for k in PARAM_TENSORS}
+    U, D = t["support"].shape if t["support"].dim() == 2 else (None, None)
+    E = t["beta"].shape[1] if t["beta"].dim() == 2 else None
+    if strict:
+        ls_ok = (D,)
+        mc_ok = ((E,),)
+        scalar_ok = all(t[k].dim() == 0 for k in ("signal_var", "noise_var"))
+    else:
+        ls_ok = {(D,), (1,)}
+        mc_ok = ((E,), (1,), ())
+        scalar_ok = all(t[k].dim() <= 1 and t[k].numel() == 1 for k in ("signal_var", "noise_var"))
+    ok = (U is not None and E is not None and t["beta"].shape[0] == U and t["B"].shape == (U, U)
+          and (t["lengthscale"].shape == ls_ok if strict else t["lengthscale"].shape in ls_ok)
+          and t["mean_const"].shape in mc_ok and scalar_ok)
+    if not ok:
+        got = ", ".join(f"{k} {tuple(t[k].shape)}" for k in PARAM_TENSORS)
+        raise ShapeError(f"the GP's tensor shapes are inconsistent: {got}; expected support (U, D), beta (U, E), "
+                         "B (U, U), lengthscale (D,), mean_const (E,) and scalar signal_var and noise_var")
+    return t
+
+
+def check_param_values(t) -> None:
+    """The predictive form's values (cheap, no decomposition): finite, lengthscales and signal
+    variance > 0, noise variance >= 0, B exactly symmetric (as :func:`build_params` makes it).
+    ``t``: a dict of the tensors or a :class:`GPParams`.
+
+    Raises:
+        NonFiniteError, OutOfDomainError, NotPSDError (B not symmetric).
+    """
+    def get(k):
+        return (t[k] if isinstance(t, dict) else getattr(t, k)).detach()
+
+    for name in PARAM_TENSORS:
+        if not np.isfinite(get(name).cpu().numpy()).all():  # numpy: ~10x faster than torch.isfinite here
+            raise NonFiniteError(f"the GP's {name} holds NaN/inf values; finite values are required")
+    for name, ok, want in (("lengthscale", bool((get("lengthscale") > 0).all()), "> 0"),
+                           ("signal_var", float(get("signal_var")) > 0, "> 0"),
+                           ("noise_var", float(get("noise_var")) >= 0, ">= 0")):
+        if not ok:
+            raise OutOfDomainError(f"the GP's {name} must be {want}, got {get(name).tolist()}")
+    B = get("B")
+    Bn = B.cpu().numpy()
+    if not np.array_equal(Bn, Bn.T):
+        raise NotPSDError(f"the GP's matrix B is not symmetric (largest |B - B^T| = {float((B - B.T).abs().max()):.3g});"
+                          " B must be symmetric positive semi-definite")
+
+
+def check_B_psd(B: torch.Tensor, rtol: float = B_PSD_RTOL) -> None:
+    r"""B positive semi-definite within rounding: smallest eigenvalue >= ``-rtol`` x the largest in
+    magnitude. For every kind B is PSD by construction, :math:`(K+\sigma^2 I)^{-1}` (exact) or
+    :math:`K_{uu}^{-1} - \Sigma_u = L_{uu}^{-\top}(I - (I + AA^\top)^{-1})L_{uu}^{-1}` (sparse). One
+    eigendecomposition (~4 ms for 300 x 300): for loading a file, not for hot paths.
+
+    Raises:
+        NotPSDError.
+    """
+    if B.numel() == 0:
+        return
+    try:
+        ev = torch.linalg.eigvalsh(B)
+    except RuntimeError as exc:  # torch.linalg.LinAlgError: no convergence
+        raise NotPSDError(f"the GP's matrix B has no eigendecomposition ({exc}); B must be symmetric PSD") from None
+    scale = float(ev.abs().max())
+    if float(ev[0]) < -rtol * scale:
+        raise NotPSDError(f"the GP's matrix B is not positive semi-definite: its smallest eigenvalue is "
+                          f"{float(ev[0]):.4g}, below -{rtol:g} x its largest magnitude {scale:.4g} (B = (K + "
+                          "noise I)^-1 for an exact GP, K_uu^-1 - Sigma_u for a sparse one, both PSD)")
+
+
+def _checked_params(params: GPParams) -> GPParams:
+    """``params`` with its shapes and (cheap) values checked, once per object (the result is
+    recorded on it); float32 tensors are refused here (:class:`GP` converts them)."""
+    if params.__dict__.get(_CHECKED) is not True:
+        t = check_param_tensors(params.kind, params.__dict__)
+        if any(t[k] is not getattr(params, k) for k in PARAM_TENSORS):
+            raise ShapeError("the GP's tensors must be float64; wrap the GPParams in bayesense.models.GP(...), which "
+                             "converts float32 ones")
+        check_param_values(t)
+        object.__setattr__(params, _CHECKED, True)
+    return params
+
+
+def _params_of(model, fn: str) -> GPParams:
+    """The checked :class:`GPParams` of ``model``: a :class:`GP` or its ``GPParams``."""
+    if isinstance(model, GP):
+        return model.params
+    if isinstance(model, GPParams):
+        return _checked_params(model)
+    raise ConfigError(f"{fn} expects a bayesense.models.GP (or its GPParams, gp.params), got {type(model).__name__}")
+
+
+def _check_bool(v, name: str) -> bool:
+    if not isinstance(v, bool | np.bool_):
+        raise ConfigError(f"{name} must be a bool (True or False), got {v!r}")
+    return bool(v)
+
+
+def _check_jitter(jitter) -> float:
+    j = real_scalar(jitter, "jitter", ConfigError)
+    if not (math.isfinite(j) and j >= 0):
+        raise ConfigError(f"jitter must be a finite number >= 0, got {jitter!r}")
+    return j
 
 
 # ----------------------------------------------------------------------------------------------
@@ -215,6 +380,7 @@ def log_marginal_likelihood(X, Y, hyper: GPHyper, kind: str = "exact", inducing=
     X, Y = _prepare_xy(X, Y)
     N, E = Y.shape
     _check_hyper_shapes(hyper, X.shape[1], E)
+    jitter = _check_jitter(jitter)
     if kind == "exact":
         K = se_kernel(X, X, hyper.lengthscale, hyper.signal_var) + hyper.noise_var * torch.eye(N, dtype=X.dtype)
         L = cholesky(K, name="K + noise")
@@ -239,6 +405,7 @@ def build_params(X, Y, hyper: GPHyper, kind: str = "exact", inducing=None, jitte
     X, Y = _prepare_xy(X, Y)
     N = X.shape[0]
     _check_hyper_shapes(hyper, X.shape[1], Y.shape[1])
+    jitter = _check_jitter(jitter)
     if kind == "exact":
         K = se_kernel(X, X, hyper.lengthscale, hyper.signal_var) + hyper.noise_var * torch.eye(N, dtype=X.dtype)
         L = cholesky(K, name="K + noise")
@@ -274,7 +441,11 @@ def build_params(X, Y, hyper: GPHyper, kind: str = "exact", inducing=None, jitte
 
 
 def predict(params: GPParams, Z, *, include_noise: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
-    """Predictive mean ``(..., E)`` and variance ``(..., E)`` at test inputs ``Z`` ``(..., D)``."""
+    """Predictive mean ``(..., E)`` and variance ``(..., E)`` at test inputs ``Z`` ``(..., D)``.
+
+    ``params``: a :class:`GP`'s ``params`` (or the GP itself)."""
+    params = _params_of(params, "predict")
+    include_noise = _check_bool(include_noise, "include_noise")
     Z = as_tensor(Z, name="Z")
     if Z.dim() < 1 or Z.shape[-1] != params.input_dim:
         raise ShapeError(f"test inputs must end in D={params.input_dim}; got shape {tuple(Z.shape)}")
@@ -293,6 +464,7 @@ def predict_with_grad(params: GPParams, z: torch.Tensor):
     its shape is checked, its values are not (the filters use :class:`FastPredictor`; :meth:`GP.predict_with_grad`
     converts and checks).
     """
+    params = _params_of(params, "predict_with_grad")
     if not isinstance(z, torch.Tensor) or z.dim() < 1 or z.shape[-1] != params.input_dim:
         raise ShapeError(f"z must be a tensor (..., D={params.input_dim}); got {type(z).__name__} "
                          f"{tuple(getattr(z, 'shape', ()))}")
@@ -319,6 +491,7 @@ class FastPredictor:
     """
 
     def __init__(self, params):
+        params = _params_of(params, "FastPredictor")
         self.ls = params.lengthscale  # (D,)
         self.ls2 = params.lengthscale.pow(2)
         Zs = params.support / params.lengthscale  # (U, D)
@@ -416,33 +589,63 @@ class GP:
         params: the frozen predictive parameters. hyper: the hyperparameters.
         meta: free-form JSON-serializable metadata saved with the model (e.g. experiment name,
             input names, the trained input box).
+
+    The parameters' kind, types and shapes are checked at construction (float32 tensors are
+    converted to float64); their values (finite, variances and lengthscales in range, B symmetric:
+    :func:`check_param_values`, no decomposition) once, when the model is first used (``gp.params``,
+    ``predict``, ``moments`` …), so a model holding NaN can still be built and inspected, never used.
     """
 
     def __init__(self, params: GPParams, hyper: GPHyper | None = None, meta: dict | None = None,
                  report: FitReport | None = None):
         if not isinstance(params, GPParams):
             raise ConfigError(f"GP needs GPParams (from fit_gp, build_params or load), got {type(params).__name__}")
+        if hyper is not None and not isinstance(hyper, GPHyper):
+            raise ConfigError(f"hyper must be a GPHyper (GPHyper.create) or None, got {type(hyper).__name__}")
         if meta is not None and not isinstance(meta, dict):
             raise ConfigError(f"meta must be a dict (JSON-serializable), got {type(meta).__name__}")
-        self.params = params
-        self.hyper = hyper or GPHyper(params.lengthscale, params.signal_var, params.noise_var, params.mean_const)
+        self.params = params  # checks the shapes (the setter)
+        self._hyper = hyper
         self.meta = dict(meta or {})
         self.report = report
+
+    @property
+    def params(self) -> GPParams:
+        """The predictive parameters, their values checked on first access (:func:`check_param_values`)."""
+        return _checked_params(self._params)
+
+    @params.setter
+    def params(self, params: GPParams) -> None:
+        if not isinstance(params, GPParams):
+            raise ConfigError(f"GP needs GPParams (from fit_gp, build_params or load), got {type(params).__name__}")
+        t = check_param_tensors(params.kind, params.__dict__)
+        if any(t[k] is not getattr(params, k) for k in PARAM_TENSORS):  # float32 converted
+            params = replace(params, **t)
+        self._params = params
+        self._hyper = None
         self._support_cross = None
         self._fast = None
+
+    @property
+    def hyper(self) -> GPHyper:
+        """The hyperparameters (given, or those of :attr:`params`)."""
+        if self._hyper is None:
+            p = self.params
+            self._hyper = GPHyper(p.lengthscale, p.signal_var, p.noise_var, p.mean_const)
+        return self._hyper
 
     # sizes
     @property
     def input_dim(self) -> int:
-        return self.params.input_dim
+        return self._params.input_dim
 
     @property
     def output_dim(self) -> int:
-        return self.params.output_dim
+        return self._params.output_dim
 
     @property
     def kind(self) -> str:
-        return self.params.kind
+        return self._params.kind
 
     def predict(self, Z, include_noise: bool = True):
         """Predictive mean and variance ``(M, E)`` each (variance of y incl. noise by default)."""
@@ -482,10 +685,15 @@ class GP:
         return PartialMoments(self, mean_u, cov_u, uncertain_dims)
 
     def with_params(self, **kw) -> GP:
-        return GP(replace(self.params, **kw), meta=self.meta)
+        """A copy with some :class:`GPParams` fields replaced (checked as :class:`GP` checks them)."""
+        fields = ("kind", *PARAM_TENSORS)
+        bad = sorted(k for k in kw if k not in fields)
+        if bad:
+            raise ConfigError(f"with_params takes GPParams fields {fields}; got {bad}")
+        return GP(replace(self._params, **kw), meta=self.meta)
 
     def __repr__(self) -> str:
-        p = self.params
+        p = self._params
         return (f"GP(kind={p.kind!r}, D={p.input_dim}, E={p.output_dim}, U={p.num_support}, "
                 f"lengthscale={p.lengthscale.tolist()}, signal_var={float(p.signal_var):.4g}, "
                 f"noise_var={float(p.noise_var):.4g})")
@@ -495,7 +703,10 @@ class GP:
 # fitting
 # ----------------------------------------------------------------------------------------------
 def _validation_nll(params: GPParams, Xv, Yv) -> float:
-    m, v = predict(params, Xv)
+    try:
+        m, v = predict(params, Xv)
+    except (NonFiniteError, OutOfDomainError, NotPSDError):  # a numerically failed round: no improvement
+        return math.inf
     return float(0.5 * (torch.log(2 * math.pi * v) + (Yv - m).pow(2) / v).mean())
 
 
@@ -552,10 +763,16 @@ def fit_gp(
     _check_fit_options(seed=seed, num_inducing=num_inducing, valid_fraction=valid_fraction, max_rounds=max_rounds,
                        iters_per_round=iters_per_round, patience=patience, jitter=jitter,
                        min_noise_var=min_noise_var, max_seconds=max_seconds, meta=meta, progress=progress)
+    if kind == "exact" and inducing_init is not None:
+        raise ConfigError("inducing_init applies to the sparse kinds ('vfe', 'fitc') only; kind='exact' uses every "
+                          "training point as support (leave inducing_init unset, or choose a sparse kind)")
+    if kind == "exact" and num_inducing is not None:
+        raise ConfigError(f"num_inducing={num_inducing!r} applies to the sparse kinds ('vfe', 'fitc') only; "
+                          "kind='exact' uses every training point as support (leave num_inducing unset)")
     X, Y = _prepare_xy(X, Y)
     N, D = X.shape
     E = Y.shape[1]
-    gen = torch.Generator().manual_seed(int(seed))
+    gen = torch.Generator().manual_seed(check_seed(seed))
     if validation is not None:
         if not isinstance(validation, tuple | list) or len(validation) != 2:
             raise ShapeError(f"validation must be a pair (X_val, Y_val); got {type(validation).__name__}")
@@ -612,7 +829,7 @@ def fit_gp(
     Zu = Zu0.clone().requires_grad_(False) if Zu0 is not None else None
 
     def hyper_now() -> GPHyper:
-        return GPHyper(torch.exp(raw_ls), torch.exp(raw_sf), torch.exp(raw_sn) + min_noise_var, mc)
+        return GPHyper._unchecked(torch.exp(raw_ls), torch.exp(raw_sf), torch.exp(raw_sn) + min_noise_var, mc)
 
     def objective():
         return -log_marginal_likelihood(Xt, Yt, hyper_now(), kind, Zu, jitter) / (Nt * E)
@@ -705,8 +922,7 @@ def fit_gp(
 
 def _check_fit_options(*, seed, num_inducing, valid_fraction, max_rounds, iters_per_round, patience, jitter,
                        min_noise_var, max_seconds, meta, progress) -> None:
-    if as_int(seed) is None:
-        raise ConfigError(f"seed must be an integer, got {seed!r}")
+    check_seed(seed)
     if num_inducing is not None and (as_int(num_inducing) is None or num_inducing < 1):
         raise ConfigError(f"num_inducing must be an integer >= 1 or None, got {num_inducing!r}")
     if not is_real(valid_fraction) or not 0.0 <= valid_fraction < 1.0:
@@ -729,16 +945,21 @@ def _check_fit_options(*, seed, num_inducing, valid_fraction, max_rounds, iters_
 def grid_inducing(bounds, shape) -> np.ndarray:
     """A full grid of pseudo-inputs over a box: ``bounds`` ``[(lo, hi), ...]`` and ``shape`` per dim."""
     try:
-        b = np.asarray(bounds, dtype=np.float64)
-    except (TypeError, ValueError) as exc:
-        raise ShapeError(f"bounds must be a list of (lo, hi) pairs; got {bounds!r}") from exc
+        b = real_array(bounds, "bounds")
+    except ShapeError as exc:
+        raise ShapeError(f"bounds must be a list of (lo, hi) pairs of real numbers; got {bounds!r} ({exc})") from None
     if b.ndim != 2 or b.shape[1] != 2 or b.shape[0] == 0:
         raise ShapeError(f"bounds must be a list of (lo, hi) pairs, one per input dim; got shape {b.shape}")
     if not np.isfinite(b).all():
         raise NonFiniteError("bounds hold NaN/inf values; finite (lo, hi) pairs are required")
-    shape = list(shape) if not is_int(shape) else [shape]
+    given = shape
+    if is_int(shape):
+        shape = [shape]
+    elif isinstance(shape, str | bytes | dict) or not hasattr(shape, "__iter__"):
+        raise ConfigError(f"shape must give one integer >= 1 per input dim ({b.shape[0]}); got {given!r}")
+    shape = list(shape)
     if len(shape) != b.shape[0] or not all(is_int(n) and n >= 1 for n in shape):
-        raise ConfigError(f"shape must give one integer >= 1 per input dim ({b.shape[0]}); got {shape!r}")
-    axes = [np.linspace(lo, hi, n) for (lo, hi), n in zip(bounds, shape, strict=True)]
+        raise ConfigError(f"shape must give one integer >= 1 per input dim ({b.shape[0]}); got {given!r}")
+    axes = [np.linspace(lo, hi, int(n)) for (lo, hi), n in zip(b, shape, strict=True)]
     mesh = np.meshgrid(*axes, indexing="ij")
     return np.stack([m.reshape(-1) for m in mesh], axis=-1)

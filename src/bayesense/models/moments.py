@@ -38,6 +38,7 @@ import torch
 from ..checks import as_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import as_tensor, check_finite, check_psd, cholesky, symmetrize
+from .gp import GP, _check_bool
 
 PRUNE_LOG_TOL = math.log(1e-16)  # skip support points whose known-input kernel factor is below this
 
@@ -52,6 +53,11 @@ class Moments(NamedTuple):
     mean: torch.Tensor
     cov: torch.Tensor
     cross_cov: torch.Tensor
+
+
+def _require_gp(gp, fn: str) -> None:
+    if not isinstance(gp, GP):
+        raise ConfigError(f"{fn} expects a bayesense.models.GP (from fit_gp or load), got {type(gp).__name__}")
 
 
 def _check_inputs(D, mean, cov, validate):
@@ -83,6 +89,8 @@ def gp_moments(gp, mean, cov, validate: bool = True) -> Moments:
     Returns:
         :class:`Moments`; differentiable by autograd w.r.t. ``mean`` and ``cov``.
     """
+    _require_gp(gp, "gp_moments")
+    validate = _check_bool(validate, "validate")
     p = gp.params
     D = p.input_dim
     mean, cov = _check_inputs(D, mean, cov, validate)
@@ -148,6 +156,7 @@ class PartialMoments:
     """
 
     def __init__(self, gp, mean_u, cov_u, uncertain_dims):
+        _require_gp(gp, "PartialMoments")
         p = gp.params
         D = p.input_dim
         self.gp = gp
@@ -491,8 +500,12 @@ def scalar_moments_plan(gp, dim: int = 0) -> ScalarMomentsPlan:
     """The model's arrays for :func:`scalar_belief_moments` with input ``dim`` uncertain (zero-copy
     numpy views where possible: this is a filter's hot path, a few dozen small operations that cost
     ~1 µs each in numpy against ~5 µs as torch ops). Rebuild it if the model's parameters change."""
+    _require_gp(gp, "scalar_moments_plan")
     p = gp.params
     D = p.input_dim
+    if as_int(dim) is None:
+        raise ConfigError(f"dim must be an integer input dim in 0..{D - 1}; got {dim!r}")
+    dim = as_int(dim)
     if not 0 <= dim < D:
         raise ShapeError(f"dim must be in 0..{D - 1}; got {dim}")
     k_idx = [j for j in range(D) if j != dim]
