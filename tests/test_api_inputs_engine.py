@@ -3,8 +3,9 @@
 Each case hands a public entry point an input the engine probe found mishandled (an untyped
 exception from the internals, a silent NaN, or a silently accepted wrong input) and asserts the
 typed error bayesense promises (:mod:`bayesense.errors`) and a key phrase of its message. The pure
-per-step functions (``step``, ``pf_step``, ``predict``, ``update``) stay unvalidated by design: the
-sequence and streaming entry points validate once.
+per-step functions (``step``, ``pf_step``, ``predict``, ``update``) check only types and shapes (a few
+µs; tests/test_filters_bad_input.py), not values: the sequence and streaming entry points validate
+the values once.
 """
 
 from __future__ import annotations

@@ -160,6 +160,22 @@ def check_psd(cov: torch.Tensor, *, name: str = "covariance", tol: float = 1e-9)
     return given
 
 
+def _valid_index(p) -> bool:
+    """One component of a batch index: an integer, a slice, ``...``, None, or integers/bools (an array)."""
+    if p is None or p is Ellipsis or isinstance(p, slice | bool):
+        return True
+    if not isinstance(p, torch.Tensor):
+        if hasattr(p, "__index__"):
+            return True
+        if isinstance(p, str | bytes) or not hasattr(p, "__len__"):
+            return False
+        try:
+            p = torch.as_tensor(p)
+        except (TypeError, ValueError, RuntimeError):
+            return False
+    return p.numel() == 0 or p.dtype == torch.bool or not (p.is_floating_point() or p.is_complex())
+
+
 def joseph_update(P: torch.Tensor, K: torch.Tensor, H: torch.Tensor, R: torch.Tensor) -> torch.Tensor:
     r"""Joseph-form covariance update :math:`(I-KH)P(I-KH)^T + K R K^T`, symmetrized.
 
@@ -254,12 +270,19 @@ class Gaussian:
         return -0.5 * (w.pow(2).sum(-1) + logdet + D * torch.log(torch.tensor(2 * torch.pi, dtype=x.dtype)))
 
     def sample(self, n: int, generator: torch.Generator) -> torch.Tensor:
-        """``n`` samples ``(n, *batch, D)`` using the given generator (positive semi-definite cov ok)."""
+        """``n`` samples ``(n, *batch, D)`` using the given generator (positive semi-definite cov ok).
+
+        Raises:
+            ConfigError: ``n`` not an integer >= 0, no ``torch.Generator``. NonFiniteError: NaN/inf in
+            the mean or covariance. NotPSDError: a covariance with a clearly negative eigenvalue
+            (beyond rounding); it is not clipped to a point mass.
+        """
         n_int = as_int(n)
         if n_int is None or n_int < 0:
             raise ConfigError(f"the number of samples n must be an integer >= 0, got {n!r}")
         n = n_int
         check_generator(generator)
+        check_finite(self.mean, "Gaussian mean")
         L = cholesky(self.cov + 0.0, name="Gaussian covariance", warn=False) if self._pd() else self._psd_sqrt()
         eps = torch.randn((n, *self.mean.shape), generator=generator, dtype=self.mean.dtype)
         return self.mean + (L @ eps.unsqueeze(-1)).squeeze(-1)
@@ -268,9 +291,57 @@ class Gaussian:
         return not bool((torch.linalg.cholesky_ex(self.cov)[1] != 0).any())
 
     def _psd_sqrt(self) -> torch.Tensor:
+        """A square root of a singular PSD covariance; eigenvalues below zero by more than rounding
+        (``1e-8·max|λ|`` of the matrix) raise :class:`NotPSDError` instead of being clipped to 0."""
+        check_finite(self.cov, "Gaussian covariance")
         evals, evecs = torch.linalg.eigh(symmetrize(self.cov))
+        ev = evals.detach()
+        top = ev.abs().amax(-1)
+        worst = (ev.amin(-1) / top.clamp_min(torch.finfo(ev.dtype).tiny)).amin()
+        if float(worst) < -1e-8:
+            raise NotPSDError(
+                f"Gaussian covariance has a negative eigenvalue ({float(worst):.3g} × its largest |eigenvalue|); "
+                "expected a positive semi-definite covariance (build beliefs with Gaussian.create to validate them)"
+            )
         return evecs * evals.clamp_min(0).sqrt().unsqueeze(-2)
 
     def __getitem__(self, idx) -> Gaussian:
-        """Index the batch dimensions."""
-        return Gaussian(self.mean[idx], self.cov[idx])
+        """Index the batch dimensions (never the event dimensions): ``g[i]``, ``g[1:3]``, ``g[mask]``.
+
+        Raises:
+            ShapeError: an unbatched Gaussian, an index out of range or with more dims than the batch.
+            ConfigError: an index of the wrong type (a string, a float).
+        """
+        bs = torch.broadcast_shapes(self.mean.shape[:-1], self.cov.shape[:-2])
+        if len(bs) == 0:
+            raise ShapeError(f"this Gaussian has no batch dimensions (mean {tuple(self.mean.shape)}); only a "
+                             "batched Gaussian (*batch, D) can be indexed")
+        parts = idx if isinstance(idx, tuple) else (idx,)
+        for p in parts:
+            if not _valid_index(p):  # torch would truncate [0.5] to [0] silently
+                raise ConfigError(f"a Gaussian is indexed over its batch shape {tuple(bs)} with integers, slices, "
+                                  f"bool masks or integer tensors; got {idx!r}")
+        if not any(p is Ellipsis for p in parts):
+            parts = (*parts, Ellipsis)
+        D = self.dim
+        mean, cov = self.mean.expand(*bs, D), self.cov.expand(*bs, D, D)  # a shared (broadcast) part
+        try:
+            return Gaussian(mean[(*parts, slice(None))], cov[(*parts, slice(None), slice(None))])
+        except IndexError as exc:
+            if any(k in str(exc) for k in ("out of", "too many", "shape", "size")):  # bounds, dims, mask shape
+                raise ShapeError(f"index {idx!r} does not fit the Gaussian's batch shape {tuple(bs)} "
+                                 f"(batch size {bs[0]}): {exc}") from None
+            raise ConfigError(f"a Gaussian is indexed over its batch shape {tuple(bs)} with integers, slices, "
+                              f"bool masks or integer tensors; got {idx!r} ({exc})") from None
+        except (TypeError, ValueError, RuntimeError) as exc:
+            raise ConfigError(f"a Gaussian is indexed over its batch shape {tuple(bs)} with integers, slices, "
+                              f"bool masks or integer tensors; got {idx!r} ({exc})") from None
+
+    def __iter__(self):
+        """The Gaussians along the first batch dimension (explicit: iteration does not rely on an IndexError)."""
+        bs = torch.broadcast_shapes(self.mean.shape[:-1], self.cov.shape[:-2])
+        if len(bs) == 0:
+            raise ShapeError(f"this Gaussian has no batch dimensions (mean {tuple(self.mean.shape)}); only a "
+                             "batched Gaussian can be iterated")
+        return (self[i] for i in range(bs[0]))
+

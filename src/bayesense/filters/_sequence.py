@@ -155,3 +155,86 @@ def check_step(inputs, y, obs_dim: int, missing: str, dtype: torch.dtype, batch:
                 check_finite(y, "y (pass missing='skip' to predict through missing observations)")
             observed = fin
     return u, y, observed
+
+
+def _step_tensor(t, dtype: torch.dtype, name: str) -> torch.Tensor:
+    """``t`` as a tensor of ``dtype``: a no-op for one already; lists and arrays converted (bools refused)."""
+    if isinstance(t, torch.Tensor) and t.dtype == dtype:
+        return t
+    return as_tensor(t, dtype, name)
+
+
+def _broadcast(a: tuple, b: tuple) -> tuple | None:
+    """The broadcast of two shapes, or None (pure Python: ``torch.broadcast_shapes`` costs ~10 µs)."""
+    out = []
+    for i in range(1, max(len(a), len(b)) + 1):
+        x = a[-i] if i <= len(a) else 1
+        z = b[-i] if i <= len(b) else 1
+        if x != z and x != 1 and z != 1:
+            return None
+        out.append(z if x == 1 else x)
+    return tuple(reversed(out))
+
+
+def _check_batch(t: torch.Tensor, batch: tuple, name: str, into: bool, event_dims: int = 1,
+                 against: str = "the belief's batch shape") -> None:
+    b = t.shape[:t.dim() - event_dims]
+    if b == batch:
+        return
+    ok = _broadcast(tuple(batch), tuple(b))
+    if ok is None or (into and ok != tuple(batch)):
+        raise ShapeError(f"{name} batch shape {tuple(b)} does not {'broadcast to' if into else 'broadcast with'} "
+                         f"{against} {tuple(batch)}")
+
+
+def check_pure_step(model, inputs, y, observed, dtype: torch.dtype, batch: torch.Size, into: bool = False,
+                    transition: bool = True):
+    """The cheap checks of the pure (hot-path) steps: ``(inputs, y)`` as tensors of the belief's ``dtype``.
+
+    Types and shapes only, a few µs (no pass over the values, no factorization): the model has a
+    transition (when ``transition``) and, with a ``y``, an observation; ``y`` ends in the observation
+    dim; the batch dims of ``inputs``, ``y`` and ``observed`` broadcast with the belief's ``batch``
+    and each other (``into``: to ``batch``, as particles carry the full batch shape); ``observed`` is
+    a bool tensor. Values (NaN/inf, positive definiteness) are the validating entries' job (``run``,
+    ``pf_run``, the streaming filters).
+    """
+    obs = getattr(model, "observation", None)
+    if (inputs is None and observed is None and type(y) is torch.Tensor and y.dtype == dtype and obs is not None
+            and (not transition or getattr(model, "transition", None) is not None)
+            and y.shape[:-1] == batch and y.dim() >= 1 and y.shape[-1] == getattr(obs, "dim", None)):
+        return inputs, y  # the common case (a y of the belief's batch shape, no inputs), in one test
+    for part, needed, cond in (("transition", transition, getattr(model, "transition", None)),
+                               ("observation", y is not None, obs)):
+        if needed and cond is None:
+            raise ConfigError(f"model must be a StateSpaceModel with a {part} conditional for this step; got "
+                              f"{type(model).__name__} without one")
+    step_batch = tuple(batch)
+    if inputs is not None:
+        inputs = _step_tensor(inputs, dtype, "inputs")
+        if inputs.dim() < 1:
+            raise ShapeError(f"inputs must have shape (*batch, k); got a scalar (shape {tuple(inputs.shape)})")
+        _check_batch(inputs, batch, "inputs", into)
+        if not into:
+            step_batch = _broadcast(step_batch, tuple(inputs.shape[:-1]))
+    if y is not None:
+        y = _step_tensor(y, dtype, "y")
+        m = getattr(obs, "dim", None)
+        if y.dim() < 1 or (isinstance(m, int) and y.shape[-1] != m):
+            raise ShapeError(f"y must have shape (*batch, m) with m={m} (the observation dim); got shape "
+                             f"{tuple(y.shape)}")
+        _check_batch(y, batch, "y", into)
+        if not into and inputs is not None:
+            step_batch = _broadcast(step_batch, tuple(y.shape[:-1]))
+            if step_batch is None:
+                raise ShapeError(f"the batch shapes of inputs {tuple(inputs.shape[:-1])} and y "
+                                 f"{tuple(y.shape[:-1])} do not broadcast with each other")
+        elif not into:
+            step_batch = _broadcast(step_batch, tuple(y.shape[:-1]))
+    if observed is not None:
+        if not isinstance(observed, torch.Tensor) or observed.dtype != torch.bool:
+            raise ShapeError(f"observed must be a bool tensor (*batch,); got {type(observed).__name__} "
+                             f"{getattr(observed, 'dtype', '')}")
+        against = "the belief's batch shape" if step_batch == tuple(batch) else \
+            "the step's batch shape (belief, inputs and y)"
+        _check_batch(observed, step_batch, "observed", True, event_dims=0, against=against)
+    return inputs, y

@@ -27,7 +27,9 @@ trial's step is skipped when any component of its observation is non-finite; its
 ``log_likelihood`` is 0 and its ``innovation`` NaN). Non-finite inputs always raise.
 
 The functions :func:`predict`, :func:`update`, :func:`step` are pure (belief in, belief out) and do
-not validate (hot path); :func:`run` validates the whole sequence once; :class:`GaussianFilter` is
+not validate values (hot path): they only make cheap type and shape checks (a Gaussian belief, a
+moment strategy, ``y`` of the observation's size; a few µs per call); :func:`run` validates the whole
+sequence once; :class:`GaussianFilter` is
 a thin streaming shell over :func:`step` that validates each call. Everything is differentiable
 (e.g. the log-likelihood w.r.t. model parameters); for speed, call inside ``torch.inference_mode()``
 (autograd Jacobians of :class:`~bayesense.filters.ssm.AdditiveNoise` still work there).
@@ -41,7 +43,7 @@ from dataclasses import dataclass
 
 import torch
 
-from ..errors import ConfigError, NonFiniteError, NumericalWarning, ShapeError
+from ..errors import ConfigError, NonFiniteError, NotPSDError, NumericalWarning, ShapeError
 from ..gaussian import Gaussian, check_finite, check_psd, cholesky, joseph_update, symmetrize
 from ._sequence import (
     check_inputs_fit,
@@ -49,10 +51,11 @@ from ._sequence import (
     check_model_dims,
     check_model_dtype,
     check_model_object,
+    check_pure_step,
     check_step,
     prepare_sequence,
 )
-from .moments import MomentStrategy
+from .moments import ExactMoments, Linearized, MomentStrategy, Unscented
 
 Tensor = torch.Tensor
 LOG2PI = math.log(2.0 * math.pi)
@@ -144,6 +147,20 @@ def repair_covariance(cov: Tensor, bad: Tensor | None = None) -> Tensor:
     if not isinstance(cov, torch.Tensor) or cov.dim() < 2 or cov.shape[-1] != cov.shape[-2]:
         raise ShapeError(f"repair_covariance needs a tensor (*b, n, n); got {type(cov).__name__} "
                          f"{tuple(getattr(cov, 'shape', ()))}")
+    if not cov.is_floating_point():
+        raise ShapeError(f"repair_covariance needs a floating-point covariance; got {cov.dtype}")
+    if bad is not None:
+        batch = cov.shape[:-2]
+        if not isinstance(bad, torch.Tensor) or bad.dtype != torch.bool:
+            raise ShapeError(f"the repair mask bad must be a bool tensor of the batch shape {tuple(batch)}; got "
+                             f"{type(bad).__name__} {getattr(bad, 'dtype', '')}")
+        try:
+            ok = torch.broadcast_shapes(bad.shape, batch) == batch
+        except RuntimeError:
+            ok = False
+        if not ok:
+            raise ShapeError(f"the repair mask bad has shape {tuple(bad.shape)}; expected the covariances' batch "
+                             f"shape {tuple(batch)} (one flag per matrix)")
     check_finite(cov, "covariance to repair")
     C = symmetrize(cov)
     evals, evecs = torch.linalg.eigh(C)
@@ -153,8 +170,27 @@ def repair_covariance(cov: Tensor, bad: Tensor | None = None) -> Tensor:
     return fixed if bad is None else torch.where(bad[..., None, None], fixed, cov)
 
 
-def _checked(mean: Tensor, cov: Tensor, what: str) -> tuple[Gaussian, Tensor]:
-    """Symmetrized, finite, positive definite (repaired if needed) belief and the repair mask ``(*b,)``."""
+def _refuse_indefinite_input(cov: Tensor) -> None:
+    """On the slow (repair) path only: raise :class:`NotPSDError` when the belief covariance handed in
+    has a clearly negative eigenvalue (below ``-1e-8·max|λ|``), which a repair would hide. The filters'
+    own beliefs are positive definite (checked by a Cholesky each step), so this only refuses a bad
+    belief given to a pure step."""
+    c = cov.detach()
+    if not bool(torch.isfinite(c).all()):
+        return  # NaN/inf: the NonFiniteError of the step reports it
+    ev = torch.linalg.eigvalsh(symmetrize(c))
+    worst = float((ev.amin(-1) / ev.abs().amax(-1).clamp_min(torch.finfo(ev.dtype).tiny)).amin())
+    if worst < -1e-8:
+        raise NotPSDError(f"the belief covariance handed to the filter step has a negative eigenvalue ({worst:.3g} × "
+                          "its largest |eigenvalue|); expected a positive semi-definite covariance (validate beliefs "
+                          "with Gaussian.create, or filter with run / GaussianFilter)")
+
+
+def _checked(mean: Tensor, cov: Tensor, what: str, source: Tensor | None = None) -> tuple[Gaussian, Tensor]:
+    """Symmetrized, finite, positive definite (repaired if needed) belief and the repair mask ``(*b,)``.
+
+    ``source``: the covariance of the belief the step started from; when a repair is needed, one with
+    a clearly negative eigenvalue raises :class:`NotPSDError` instead (slow path only)."""
     cov = 0.5 * (cov + cov.mT)
     _, info = torch.linalg.cholesky_ex(cov)
     bad = info != 0
@@ -164,20 +200,25 @@ def _checked(mean: Tensor, cov: Tensor, what: str) -> tuple[Gaussian, Tensor]:
                 f"the {what} belief became NaN/inf: a model function (mean, Jacobian, noise or moments) "
                 "returned non-finite values for a finite belief"
             )
+        if source is not None:
+            _refuse_indefinite_input(source)
         warnings.warn(f"{what} covariance lost positive-definiteness in {int(bad.sum())} trial(s); "
                       "repaired by clipping its eigenvalues", NumericalWarning, stacklevel=3)
         cov = repair_covariance(cov, bad)
     return Gaussian(mean, cov), bad
 
 
-def _factor_innovation_cov(S: Tensor) -> tuple[Tensor, Tensor, Tensor | None]:
-    """Cholesky factor of S ``(*b, m, m)``; an indefinite S is repaired (warned) rather than raised."""
+def _factor_innovation_cov(S: Tensor, source: Tensor | None = None) -> tuple[Tensor, Tensor, Tensor | None]:
+    """Cholesky factor of S ``(*b, m, m)``; an indefinite S is repaired (warned) rather than raised
+    (unless it comes from an indefinite belief covariance ``source``: :class:`NotPSDError`)."""
     L, info = torch.linalg.cholesky_ex(S)
     if not bool(info.any()):
         return S, L, None
     if not bool(torch.isfinite(S).all()):
         raise NonFiniteError("the innovation covariance S became NaN/inf: a model function returned "
                              "non-finite values for a finite belief")
+    if source is not None:
+        _refuse_indefinite_input(source)
     bad = info != 0
     warnings.warn(f"innovation covariance S lost positive-definiteness in {int(bad.sum())} trial(s); "
                   "repaired by clipping its eigenvalues", NumericalWarning, stacklevel=3)
@@ -191,12 +232,12 @@ def _pair(moments):
 
 def _predict(belief: Gaussian, model, inputs, strategy) -> tuple[Gaussian, Tensor]:
     jm = strategy(model.transition, belief, inputs)
-    return _checked(jm.mean, jm.cov, "predicted")
+    return _checked(jm.mean, jm.cov, "predicted", belief.cov)
 
 
 def _update(belief: Gaussian, model, y: Tensor, inputs, strategy, observed: Tensor | None) -> Update:
     jm = strategy(model.observation, belief, inputs)
-    S, L, bad_S = _factor_innovation_cov(jm.cov)  # (*b, m, m), L L^T = S
+    S, L, bad_S = _factor_innovation_cov(jm.cov, belief.cov)  # (*b, m, m), L L^T = S
     r = y - jm.mean  # (*b, m)
     if observed is not None:
         r = torch.where(observed.unsqueeze(-1), r, 0.0)
@@ -226,7 +267,7 @@ def _update(belief: Gaussian, model, y: Tensor, inputs, strategy, observed: Tens
         obs_mask = observed.expand(ll.shape)
     else:
         obs_mask = torch.ones(ll.shape, dtype=torch.bool)
-    filtered, bad = _checked(mean, cov, "filtered")
+    filtered, bad = _checked(mean, cov, "filtered", P)
     if bad_S is not None:
         bad = bad | bad_S
     return Update(filtered, ll, r, S, obs_mask, bad)
@@ -246,7 +287,12 @@ def predict(belief: Gaussian, model, inputs: Tensor | None = None, *,
 
     Returns:
         The predicted belief ``(*b, n)`` (covariance repaired and warned about if it was not PD).
+
+    Raises:
+        ConfigError: ``belief`` is not a Gaussian, ``moments`` not a strategy. ShapeError: ``inputs``
+        of the wrong shape (only such cheap checks; values are not validated).
     """
+    inputs, _ = _check_pure(belief, model, moments, inputs, None, None)
     return _predict(belief, model, inputs, _pair(moments)[0])[0]
 
 
@@ -259,7 +305,15 @@ def update(belief: Gaussian, model, y: Tensor, inputs: Tensor | None = None, *,
         belief: ``(*b, n)``. y: ``(*b, m)``. inputs: ``(*b, k)`` or ``None``.
         moments: a strategy, or a pair ``(transition, observation)``.
         observed: optional ``(*b,)`` bool; trials with False keep the prior (no update).
+
+    Raises:
+        ConfigError: ``belief`` is not a Gaussian, ``moments`` not a strategy. ShapeError: ``y`` missing
+        or not ``(*b, m)`` with the observation's ``m``, ``inputs``/``observed`` of the wrong shape
+        (only such cheap checks; values are not validated).
     """
+    if y is None:
+        raise ShapeError("update needs an observation y (*b, m); got None (use predict for a predict-only step)")
+    inputs, y = _check_pure(belief, model, moments, inputs, y, observed, transition=False)
     return _update(belief, model, y, inputs, _pair(moments)[1], observed)
 
 
@@ -268,7 +322,8 @@ def step(belief: Gaussian, model, inputs: Tensor | None, y: Tensor | None, *,
          observed: Tensor | None = None) -> Step:
     """One filter step: predict ``x_t`` with inputs ``u_t``, then update with ``y_t``.
 
-    Pure and unvalidated (hot path); :func:`run` and :class:`GaussianFilter` validate.
+    Pure; no value checks (hot path), only cheap type/shape ones; :func:`run` and :class:`GaussianFilter`
+    validate.
 
     Args:
         belief: filtered belief over ``x_{t-1}``, ``(*b, n)``.
@@ -278,7 +333,19 @@ def step(belief: Gaussian, model, inputs: Tensor | None, y: Tensor | None, *,
         moments: a strategy (:class:`Linearized`, :class:`Unscented`, :class:`ExactMoments`) or a
             pair ``(transition strategy, observation strategy)``.
         observed: optional ``(*b,)`` bool mask of the trials whose ``y`` is used.
+
+    Raises:
+        ConfigError: ``belief`` is not a Gaussian, ``moments`` not a strategy. ShapeError: ``y`` not
+        ``(*b, m)`` with the observation's ``m``, ``inputs``/``observed`` of the wrong shape (only such
+        cheap checks; values are not validated).
     """
+    inputs, y = _check_pure(belief, model, moments, inputs, y, observed)
+    return _step(belief, model, inputs, y, moments, observed)
+
+
+def _step(belief: Gaussian, model, inputs: Tensor | None, y: Tensor | None, moments,
+          observed: Tensor | None) -> Step:
+    """:func:`step` without its checks (``run`` and ``GaussianFilter`` validated everything)."""
     mt, mo = _pair(moments)
     pred, bad_p = _predict(belief, model, inputs, mt)
     if y is None:
@@ -289,11 +356,26 @@ def step(belief: Gaussian, model, inputs: Tensor | None, y: Tensor | None, *,
                 bad_p | u.repaired)
 
 
+def _check_pure(belief, model, moments, inputs, y, observed, transition: bool = True):
+    """The pure steps' cheap checks (types and shapes, no pass over values): ``(inputs, y)`` as tensors."""
+    if not isinstance(belief, Gaussian):
+        raise ConfigError(f"belief must be a bayesense.gaussian.Gaussian, got {type(belief).__name__}")
+    if type(moments) not in _BUILTIN_STRATEGIES:  # the fast path: one of ours, an instance
+        _check_moments(moments)
+    return check_pure_step(model, inputs, y, observed, belief.mean.dtype, belief.batch_shape,
+                           transition=transition)
+
+
+_BUILTIN_STRATEGIES = frozenset({Linearized, Unscented, ExactMoments})
+
+
 def _check_moments(moments) -> None:
     parts = moments if isinstance(moments, tuple) else (moments,)
-    if len(parts) not in (1, 2) or not all(callable(m) and callable(getattr(m, "check", None)) for m in parts):
+    if len(parts) != (2 if isinstance(moments, tuple) else 1) or not all(
+            callable(m) and callable(getattr(m, "check", None)) and not isinstance(m, type) for m in parts):
+        hint = " (a class: pass an instance, e.g. Linearized())" if any(isinstance(m, type) for m in parts) else ""
         raise ConfigError(f"moments must be a strategy (Linearized(), Unscented(), ExactMoments()) or a pair "
-                          f"(transition strategy, observation strategy); got {moments!r}")
+                          f"(transition strategy, observation strategy); got {moments!r}{hint}")
 
 
 def _check_prior(prior, model) -> None:
@@ -350,7 +432,7 @@ def run(prior: Gaussian, model, observations, inputs=None, *,
     preds_m, preds_c, filt_m, filt_c, lls, innov, icov, rep = ([] for _ in range(8))
     for t, y in enumerate(seq.ys):
         u = None if seq.us is None else seq.us[t]
-        s = step(belief, model, u, y, moments=moments, observed=seq.step_observed[t])
+        s = _step(belief, model, u, y, moments, seq.step_observed[t])
         belief = s.filtered
         preds_m.append(s.predicted.mean)
         preds_c.append(s.predicted.cov)
@@ -424,7 +506,7 @@ class GaussianFilter:
         if k != self._inputs_k:  # the model's needs do not change: check each input size once
             check_inputs_fit(self.model, k)
             self._inputs_k = k
-        s = step(self._belief, self.model, u, y, moments=self.moments, observed=observed)
+        s = _step(self._belief, self.model, u, y, self.moments, observed)
         self._belief = s.filtered
         self.t += 1
         return s

@@ -41,10 +41,11 @@ from ._sequence import (
     check_model_dims,
     check_model_dtype,
     check_model_object,
+    check_pure_step,
     check_step,
     prepare_sequence,
 )
-from .resampling import Resampler, get_resampler, systematic, unchecked
+from .resampling import Resampler, get_resampler, is_builtin, systematic, unchecked
 from .ssm import require
 
 Tensor = torch.Tensor
@@ -224,7 +225,10 @@ def pf_step(belief: ParticleBelief, model, inputs: Tensor | None, y: Tensor | No
             observed: Tensor | None = None) -> PFStep:
     """One bootstrap particle-filter step (propagate, weight, estimate, maybe resample).
 
-    Pure and unvalidated (hot path); :func:`pf_run` and :class:`ParticleFilter` validate.
+    Pure; no value checks (hot path), only cheap type/shape ones (a particle belief, a generator, ``y``
+    of the observation's size, a valid ``ess_threshold`` and resampler); :func:`pf_run` and
+    :class:`ParticleFilter` validate. The output of a resampler other than the built-in ones is checked
+    (an int64 tensor ``(*b, N)`` of indices in ``0..N-1``).
 
     Args:
         belief: particles over ``x_{t-1}`` ``(*b, N, n)`` (carrying the full batch shape).
@@ -236,7 +240,46 @@ def pf_step(belief: ParticleBelief, model, inputs: Tensor | None, y: Tensor | No
         resample: a resampling function (:mod:`~bayesense.filters.resampling`).
         ess_threshold: resample when ESS < ``ess_threshold · N`` (0 never, 1 whenever not uniform).
         observed: optional ``(*b,)`` bool mask of the trials whose ``y`` is used.
+
+    Raises:
+        ConfigError: not a ParticleBelief, generator, resampler or threshold in [0, 1]. ShapeError:
+        ``y``/``inputs``/``observed`` of the wrong shape, or a resampler's output of the wrong shape or
+        dtype. OutOfDomainError: a resampler returned indices outside ``0..N-1``.
     """
+    if not isinstance(belief, ParticleBelief):
+        raise ConfigError(f"belief must be a ParticleBelief, got {type(belief).__name__}")
+    check_generator(generator)
+    if not callable(resample):
+        resample = get_resampler(resample)  # a name; anything else is a ConfigError
+    if not (type(ess_threshold) is float and 0.0 <= ess_threshold <= 1.0):
+        ess_threshold = _check_threshold(ess_threshold)
+    inputs, y = check_pure_step(model, inputs, y, observed, belief.particles.dtype, belief.batch_shape, into=True)
+    return _pf_step(belief, model, inputs, y, generator, resample, ess_threshold, observed)
+
+
+_INT_DTYPES = (torch.int64, torch.int32, torch.int16, torch.int8, torch.uint8)
+
+
+def _check_resampled(idx, w: Tensor, resample) -> Tensor:
+    """The ancestors a user resampler returned: an integer tensor of the weights' shape, in ``0..N-1``."""
+    who = f"resample={getattr(resample, '__name__', None) or type(resample).__name__}"
+    if not isinstance(idx, torch.Tensor) or idx.dtype not in _INT_DTYPES:
+        raise ShapeError(f"the resampler {who} must return an integer (int64) tensor of ancestor indices "
+                         f"{tuple(w.shape)}; got {type(idx).__name__} {getattr(idx, 'dtype', '')}")
+    if idx.shape != w.shape:
+        raise ShapeError(f"the resampler {who} must return ancestor indices of the weights' shape {tuple(w.shape)} "
+                         f"(*b, N); got shape {tuple(idx.shape)}")
+    N = w.shape[-1]
+    lo, hi = int(idx.min()), int(idx.max())
+    if lo < 0 or hi >= N:
+        raise OutOfDomainError(f"the resampler {who} returned ancestor indices {lo}..{hi}; expected indices of the "
+                               f"N={N} particles, in 0..{N - 1}")
+    return idx if idx.dtype == torch.int64 else idx.to(torch.int64)
+
+
+def _pf_step(belief: ParticleBelief, model, inputs: Tensor | None, y: Tensor | None, generator: torch.Generator,
+             resample: Resampler, ess_threshold: float, observed: Tensor | None) -> PFStep:
+    """:func:`pf_step` without its entry checks (``pf_run`` and ``ParticleFilter`` validated everything)."""
     x_prev, lw_prev = belief.particles, belief.log_weights
     N = x_prev.shape[-2]
     x = model.transition.sample(x_prev, _expand_to(inputs, x_prev), generator)  # (*b, N, n)
@@ -273,6 +316,8 @@ def pf_step(belief: ParticleBelief, model, inputs: Tensor | None, y: Tensor | No
     need = ess < ess_threshold * N
     if bool(need.any()):
         idx = unchecked(resample)(w, generator)  # (*b, N); the weights are the filter's own, valid
+        if not is_builtin(resample):
+            idx = _check_resampled(idx, w, resample)
         xr = torch.gather(x, -2, idx.unsqueeze(-1).expand(x.shape))
         lwr = torch.full_like(lw, -math.log(N))
         if bool(need.all()):
@@ -345,8 +390,7 @@ def pf_run(initial: ParticleBelief, model, observations, inputs=None, *, generat
     means, covs, lls, ess, rs, dg = ([] for _ in range(6))
     for t, y in enumerate(seq.ys):
         u = None if seq.us is None else seq.us[t]
-        s = pf_step(belief, model, u, y, generator=generator, resample=resample,
-                    ess_threshold=ess_threshold, observed=seq.step_observed[t])
+        s = _pf_step(belief, model, u, y, generator, resample, ess_threshold, seq.step_observed[t])
         belief = s.belief
         means.append(s.mean)
         covs.append(s.cov)
@@ -401,8 +445,7 @@ class ParticleFilter:
         if k != self._inputs_k:  # the model's needs do not change: check each input size once
             check_inputs_fit(self.model, k)
             self._inputs_k = k
-        s = pf_step(self._belief, self.model, u, y, generator=self.generator, resample=self.resample,
-                    ess_threshold=self.ess_threshold, observed=observed)
+        s = _pf_step(self._belief, self.model, u, y, self.generator, self.resample, self.ess_threshold, observed)
         self._belief = s.belief
         self.t += 1
         return s

@@ -145,8 +145,13 @@ def _check_index_tensor(t, name: str) -> None:
                          f"{getattr(t, 'dtype', '')} {tuple(getattr(t, 'shape', ()))}")
 
 
-def _check_weights(weights, generator) -> None:
-    """Public resamplers' entry check (the particle filter calls the unchecked ones on its own weights)."""
+def _check_weights(weights, generator) -> Tensor:
+    """Public resamplers' entry check (the particle filter calls the unchecked ones on its own weights).
+
+    Returns the weights, divided by their per-trial maximum when their sum is not a normal float
+    (finite weights such as ``[1e308, 1e308]`` overflow the cumulative sum, subnormal ones lose
+    precision); otherwise unchanged, so the draws are those of the unchecked scheme.
+    """
     if not isinstance(weights, Tensor) or weights.dim() < 1 or not weights.is_floating_point():
         raise ShapeError(f"weights must be a floating-point tensor (*b, N); got {type(weights).__name__} "
                          f"{getattr(weights, 'dtype', '')} {tuple(getattr(weights, 'shape', ()))}")
@@ -158,8 +163,12 @@ def _check_weights(weights, generator) -> None:
         raise NonFiniteError("weights hold NaN/inf values; expected finite non-negative weights")
     if bool((weights < 0).any()):
         raise OutOfDomainError(f"weights must be non-negative; the smallest is {float(weights.min()):.3g}")
-    if not bool((weights.sum(-1) > 0).all()):
+    total = weights.sum(-1)
+    if not bool((total > 0).all()):
         raise OutOfDomainError("the weights of some trial are all zero; expected at least one positive weight")
+    if not bool((total.isfinite() & (total >= torch.finfo(weights.dtype).tiny)).all()):
+        weights = weights / weights.amax(-1, keepdim=True)  # the largest becomes 1: the sum is at most N
+    return weights
 
 
 def systematic(weights: Tensor, generator: torch.Generator) -> Tensor:
@@ -171,7 +180,7 @@ def systematic(weights: Tensor, generator: torch.Generator) -> Tensor:
     Returns:
         ``(*b, N)`` int64 ancestor indices (sorted).
     """
-    _check_weights(weights, generator)
+    weights = _check_weights(weights, generator)
     return _systematic(weights, generator)
 
 
@@ -184,7 +193,7 @@ def stratified(weights: Tensor, generator: torch.Generator) -> Tensor:
     Returns:
         ``(*b, N)`` int64 ancestor indices (sorted).
     """
-    _check_weights(weights, generator)
+    weights = _check_weights(weights, generator)
     return _stratified(weights, generator)
 
 
@@ -197,7 +206,7 @@ def multinomial(weights: Tensor, generator: torch.Generator) -> Tensor:
     Returns:
         ``(*b, N)`` int64 ancestor indices (in draw order).
     """
-    _check_weights(weights, generator)
+    weights = _check_weights(weights, generator)
     return _multinomial(weights, generator)
 
 
@@ -210,7 +219,7 @@ def residual(weights: Tensor, generator: torch.Generator) -> Tensor:
     Returns:
         ``(*b, N)`` int64 ancestor indices (sorted).
     """
-    _check_weights(weights, generator)
+    weights = _check_weights(weights, generator)
     return _residual(weights, generator)
 
 
@@ -226,11 +235,23 @@ def counts_to_indices(counts: Tensor) -> Tensor:
 
 _UNCHECKED: dict = {systematic: _systematic, stratified: _stratified, multinomial: _multinomial,
                     residual: _residual}
+_BODIES = frozenset(_UNCHECKED.values())
 
 
 def unchecked(scheme: Resampler) -> Resampler:
     """The entry-check-free body of a built-in scheme (the filters' own weights are valid); else ``scheme``."""
-    return _UNCHECKED.get(scheme, scheme)
+    try:
+        return _UNCHECKED.get(scheme, scheme)
+    except TypeError:  # an unhashable callable (an instance of a non-frozen dataclass with __call__)
+        return scheme
+
+
+def is_builtin(scheme: Resampler) -> bool:
+    """Whether ``scheme`` is one of the built-in schemes (or its unchecked body): its output needs no check."""
+    try:
+        return scheme in _UNCHECKED or scheme in _BODIES
+    except TypeError:
+        return False
 
 
 RESAMPLERS: dict[str, Resampler] = {

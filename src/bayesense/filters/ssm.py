@@ -117,7 +117,15 @@ def autograd_jacobian(fn: Callable[[Tensor, Tensor | None], Tensor], x: Tensor, 
 
     Returns:
         ``(mean (..., m), jacobian (..., m, n))``.
+
+    Raises:
+        ConfigError: ``fn`` is not callable. ShapeError: ``x`` is not a floating-point tensor.
     """
+    if not callable(fn):
+        raise ConfigError(f"autograd_jacobian needs a callable fn(x, inputs) -> (..., m); got {type(fn).__name__}")
+    if not isinstance(x, Tensor) or not x.is_floating_point() or x.dim() < 1:
+        raise ShapeError(f"autograd_jacobian needs x as a floating-point tensor (..., n); got {type(x).__name__} "
+                         f"{getattr(x, 'dtype', '')} {tuple(getattr(x, 'shape', ()))}")
     if torch.is_inference_mode_enabled():
         with torch.inference_mode(False):
             xc = x.clone()
@@ -155,18 +163,33 @@ def gaussian_log_likelihood(y: Tensor, mean: Tensor, cov: Tensor) -> Tensor:
     """log N(y | mean, cov) with a Cholesky factorization; broadcasting.
 
     Args:
-        y: ``(..., m)``. mean: ``(..., m)``. cov: ``(..., m, m)`` positive definite.
+        y: ``(..., m)``. mean: ``(..., m)``. cov: ``(..., m, m)`` positive definite. Tensors, or
+            arrays/lists of real numbers (converted to the dtype of the tensors given, else float64).
 
     Returns:
-        ``(...,)``.
+        ``(...,)``; ``-inf`` only where a finite residual is so large its density underflows.
+
+    Raises:
+        ShapeError: not real numbers, or the sizes do not match. NonFiniteError: NaN/inf in ``y``,
+        ``mean`` or ``cov`` (found from a non-finite result, so the finite case costs nothing extra).
+        NotPSDError: ``cov`` not positive definite (even with jitter).
     """
-    if y.shape[-1:] != mean.shape[-1:] or cov.shape[-2:] != (mean.shape[-1], mean.shape[-1]):
+    if not (isinstance(y, Tensor) and isinstance(mean, Tensor) and isinstance(cov, Tensor)):
+        dtype = next((t.dtype for t in (y, mean, cov) if isinstance(t, Tensor) and t.is_floating_point()),
+                     DEFAULT_DTYPE)
+        y, mean, cov = (as_tensor(t, dtype, name) for t, name in ((y, "y"), (mean, "mean"), (cov, "cov")))
+    if y.dim() < 1 or mean.dim() < 1 or cov.dim() < 2 or y.shape[-1:] != mean.shape[-1:] or \
+            cov.shape[-2:] != (mean.shape[-1], mean.shape[-1]):
         raise ShapeError(f"gaussian_log_likelihood needs y (..., m), mean (..., m) and cov (..., m, m) with one m; "
                          f"got {tuple(y.shape)}, {tuple(mean.shape)}, {tuple(cov.shape)}")
     L, info = torch.linalg.cholesky_ex(cov)
     if bool((info != 0).any()):
         L = cholesky(cov, name="observation noise covariance")
-    return _log_likelihood_factored(y - mean, L, 2.0 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1))
+    ll = _log_likelihood_factored(y - mean, L, 2.0 * torch.log(L.diagonal(dim1=-2, dim2=-1)).sum(-1))
+    if not math.isfinite(float(ll.detach().sum())):  # one reduction (a NaN or ±inf anywhere shows in the sum)
+        for t, name in ((y, "y"), (mean, "mean"), (cov, "cov")):
+            check_finite(t, f"gaussian_log_likelihood {name}")
+    return ll
 
 
 def _log_likelihood_factored(r: Tensor, L: Tensor, logdet: Tensor) -> Tensor:
