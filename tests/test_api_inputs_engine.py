@@ -750,3 +750,11 @@ def test_hyperparameters_and_fit_options_take_integral_and_nested_forms(data):
     a = fit_gp(X, Y, kind="vfe", num_inducing=10, seed=1)
     b = fit_gp(X, Y, kind="vfe", num_inducing=10.0, seed=1.0)
     assert torch.equal(a.params.beta, b.params.beta)
+
+
+@pytest.mark.parametrize("beta", [-100.0, -1e-9])
+def test_unscented_refuses_a_negative_beta(beta):
+    """beta >= 0 (Julier 2002; Wan & van der Merwe 2000); beta = 0 and the default 2 are fine."""
+    with pytest.raises(ConfigError, match="beta must be >= 0"):
+        Unscented(beta=beta)
+    assert Unscented(beta=0.0).beta == 0.0 and Unscented().beta == 2.0

@@ -128,6 +128,8 @@ class Unscented:
             object.__setattr__(self, name, f)  # a 0-d array/tensor or numpy scalar is stored as a float
         if not self.alpha > 0:
             raise ConfigError(f"Unscented alpha must be > 0, got {self.alpha}")
+        if not self.beta >= 0:  # Julier 2002, Wan & van der Merwe 2000: beta >= 0 (2 optimal for Gaussians)
+            raise ConfigError(f"Unscented beta must be >= 0 (2 is optimal for Gaussian priors), got {self.beta:g}")
 
     def check(self, cond) -> None:
         require(cond, ("mean", "noise_cov"), "Unscented (UKF)")
