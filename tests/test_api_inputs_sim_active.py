@@ -88,7 +88,7 @@ def test_density_range_bounds_the_fill_both_ways(rig):
 # ------------------------------------------------------------------------------------------------
 # findings 12 (rng), 15 (config), 16 (record / record_batch arguments)
 # ------------------------------------------------------------------------------------------------
-@pytest.mark.parametrize("rng", [-1, "x", 1.5, True])
+@pytest.mark.parametrize("rng", [-1, "x", 1.5, True, None])  # None: a different recording at every call
 def test_record_refuses_bad_rng(rig, rng):
     with pytest.raises(ConfigError, match="rng"):
         rig.record(300.0, 0.5, 0.0, rng)
@@ -479,7 +479,8 @@ def test_time_cap_must_be_a_number(model, cap):
         make_strategy("active", box, first, gp=gp, time_cap_s=cap)
     with pytest.raises(ConfigError, match="time_cap_s"):
         optimize_action(InformationObjective(gp, [1.5], [[1.0]]), box, time_cap_s=cap)
-    assert make_strategy("active", box, first, gp=gp, time_cap_s=np.float32(0.25)).time_cap_s == 0.25
+    for ok in (np.float32(0.25), torch.tensor(0.25), np.array([0.25])):  # numbers, as seeds and steps take them
+        assert make_strategy("active", box, first, gp=gp, time_cap_s=ok).time_cap_s == 0.25
 
 
 def test_scoring_grid_for_refuses_a_non_model_or_bad_dims(model):
@@ -508,3 +509,27 @@ def test_strategies_refuse_bad_steps_and_steps_past_their_plan(model):
         with pytest.raises(ConfigError, match="past the plan"):
             make_strategy(name, box, first, 5).select(6, None, g)
     assert make_strategy("random", box, first, 5).select(6, None, g).action.shape == (2,)  # no plan to leave
+
+
+@pytest.mark.parametrize("seed", [-1, 1.5, "3", None, True])
+def test_training_data_seed_must_be_a_seed(seed):
+    """None wrote a file that no seed reproduces (its marker said --seed None); True was seed 1."""
+    from bayesense.sim.bottle_data import collect_training_data
+
+    with pytest.raises(ConfigError, match="seed"):
+        collect_training_data(n_points=30, seed=seed)
+
+
+def test_training_data_progress_and_rig_checked_before_the_work():
+    from bayesense.experiments import viscosity as V
+    from bayesense.sim.bottle_data import collect_training_data
+
+    with pytest.raises(ConfigError, match="progress"):
+        collect_training_data(n_points=30, seed=0, progress=3)
+    with pytest.raises(ConfigError, match="rig"):
+        collect_training_data(n_points=30, seed=0, rig="rig")
+    with pytest.raises(ConfigError, match="progress"):
+        V.train_sensor_model(n_points=30, progress=3)
+    a = collect_training_data(n_points=30, seed=np.int64(5))
+    b = collect_training_data(n_points=30, seed=np.random.default_rng(5))  # a generator stands for its seed
+    assert np.array_equal(a.features, b.features)

@@ -456,3 +456,39 @@ def test_bools_of_either_kind_still_work(gp):
     a = gp.moments(m, C, validate=np.bool_(False))
     b = gp.moments(m, C, validate=True)
     assert torch.equal(a.mean, b.mean)
+
+
+def test_partial_moments_refuses_a_flat_covariance():
+    """Only the element count was checked: a flat (4,) or (1, 4) covariance was read as 2 x 2."""
+    X = torch.rand(30, 3, dtype=torch.float64, generator=torch.Generator().manual_seed(0))
+    gp = fit_gp(X, X[:, :1].sin(), kind="exact", max_rounds=1)
+    m = torch.tensor([0.5, 0.5], dtype=torch.float64)
+    for cov in (torch.tensor([1.0, 0.0, 0.0, 1.0]), torch.tensor([[1.0, 0.0, 0.0, 1.0]])):
+        with pytest.raises(ShapeError, match=r"cov \(2, 2\)"):
+            gp.partial_moments(m, cov.to(torch.float64), [0, 1])
+    ref = gp.partial_moments(m, torch.eye(2, dtype=torch.float64), [0, 1])
+    one = gp.partial_moments(m[None], torch.eye(2, dtype=torch.float64)[None], [0, 1])  # a batch of one
+    x = torch.tensor([[0.3]], dtype=torch.float64)
+    assert torch.equal(ref(x).mean, one(x).mean)
+
+
+def test_every_model_writer_refuses_to_overwrite_a_file_bayesense_did_not_write(tmp_path):
+    """write_bundle, under every model format (GP, PolyFit, RNN, CVAE), replaces only an earlier
+    bayesense model file (or an empty one) and leaves anything else as it was."""
+    import numpy as np
+
+    from bayesense.errors import OutputPathError
+    from bayesense.models.baselines import PolyFit, load_polyfit, save_polyfit
+
+    notes = tmp_path / "notes.safetensors"
+    notes.write_text("my notes")
+    model = PolyFit(np.array([1.0, 2.0, 3.0]))
+    with pytest.raises(OutputPathError, match="refusing to overwrite"):
+        save_polyfit(model, notes)
+    assert notes.read_text() == "my notes"
+    ours = tmp_path / "p.safetensors"
+    save_polyfit(model, ours)
+    save_polyfit(PolyFit(np.array([4.0, 5.0])), ours)  # its own earlier file: replaced
+    assert load_polyfit(ours).coef.tolist() == [4.0, 5.0]
+    with pytest.raises(OutputPathError, match="folder"):
+        save_polyfit(model, tmp_path)

@@ -224,6 +224,23 @@ def test_viscosity_training_table(tmp_path):
         read_viscosity_training_table(write_csv(tmp_path / "noy.csv", no_y))
 
 
+@pytest.mark.parametrize("cell", ["0.0_909", "\u0660.\u0669"])
+def test_feature_block_refuses_what_a_single_column_refuses(tmp_path, cell):
+    """The feature columns are read in one block (a fast path); a cell float() takes but a data file
+    holds by mistake is refused there too, named by row and column, as in any other column."""
+    rng = np.random.default_rng(4)
+    cols = _viscosity_cols(40, rng, theta=rng.choice([0.0, 2.0, 3.0], 40))
+    path = write_csv(tmp_path / "t.csv", cols)
+    lines = path.read_text().splitlines()
+    head = lines[1].split(",")
+    row = lines[2 + 6].split(",")  # data row 7, file line 9
+    row[head.index("y3")] = cell
+    lines[2 + 6] = ",".join(row)
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataFileError, match=r"row 7 \(line 9\) column 'y3' holds"):
+        read_viscosity_training_table(path)
+
+
 def test_viscosity_observations_custom_columns(tmp_path):
     rng = np.random.default_rng(3)
     cols = {"f": rng.uniform(0.3, 1.1, 4), "phi": rng.uniform(-25, 25, 4)}

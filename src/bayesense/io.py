@@ -134,6 +134,7 @@ def write_bundle(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta
 
     Raises:
         ConfigError: ``meta`` lacks the format keys or is not JSON-serializable.
+        OutputPathError: ``path`` is a folder, or an existing file bayesense did not write.
     """
     from safetensors.torch import save_file
 
@@ -143,7 +144,10 @@ def write_bundle(path: str | os.PathLike, tensors: dict[str, torch.Tensor], meta
         raise ConfigError("bundle metadata must be a dict holding 'format' and 'format_version'")
     if not isinstance(path, str | os.PathLike):
         raise OutputPathError(f"a model path must be a str or os.PathLike, got {type(path).__name__}")
-    path = Path(path)
+    from .outputs import check_output_file, is_bayesense_model
+
+    # an existing file may be replaced only if it is a bayesense model file (or empty)
+    path = check_output_file(path, "model path", is_bayesense_model, "a model file")
     clean = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     meta = {k: v for k, v in meta.items() if k not in (CHECKSUM_KEY, META_CHECKSUM_KEY)}
     meta[CHECKSUM_KEY] = tensors_sha256(clean)

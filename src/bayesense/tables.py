@@ -271,8 +271,10 @@ def _numeric_block(table: Table, names: list[str]) -> np.ndarray:
     """(rows, len(names)) float64; a fast path for CSV, and :func:`numeric_column`'s messages on failure."""
     if table.rows is not None and names:
         idx = [table.columns.index(n) for n in names]
+        cells = [[r[j] for j in idx] for r in table.rows]
+        text = "".join("".join(c) for c in cells)  # what _number refuses, checked in one pass
         try:
-            out = np.array([[r[j] for j in idx] for r in table.rows], dtype=np.float64)
+            out = None if "_" in text or not text.isascii() else np.array(cells, dtype=np.float64)
         except ValueError:
             out = None
         if out is not None and np.isfinite(out).all():

@@ -164,6 +164,8 @@ def train_sensor_model(
     check_kind(kind)
     seed = check_seed(seed)
     valid_fraction = check_valid_fraction(valid_fraction)
+    if progress is not None and not callable(progress):
+        raise ConfigError(f"progress must be a callable advance(n) or None, got {progress!r}")
     if data is not None:
         from ..tables import read_viscosity_training
 

@@ -169,7 +169,11 @@ class PartialMoments:
         Du = len(self.u_idx)
         mean_u = as_tensor(mean_u, name="belief mean")
         cov_u = as_tensor(cov_u, name="belief cov")
-        if mean_u.numel() != Du or cov_u.numel() != Du * Du:  # a batch of one, (1, Du) / (1, Du, Du), is fine
+        def fits(t, event):  # the event shape after leading 1s (a batch of one), or one value for Du = 1
+            return (Du == 1 and t.numel() == 1) or (
+                tuple(t.shape[t.dim() - len(event):]) == event and all(k == 1 for k in t.shape[:t.dim() - len(event)]))
+
+        if not (fits(mean_u, (Du,)) and fits(cov_u, (Du, Du))):  # a batch of one, (1, Du) / (1, Du, Du), is fine
             raise ShapeError(f"with {Du} uncertain dim(s) the belief needs mean ({Du},) and cov ({Du}, {Du}); got "
                              f"{tuple(mean_u.shape)} and {tuple(cov_u.shape)}")
         mean_u = mean_u.reshape(Du)

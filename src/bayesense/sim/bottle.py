@@ -140,7 +140,7 @@ import numpy as np
 
 from bayesense.errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 
-from ..checks import is_finite_real, is_int, is_real, to_numpy
+from ..checks import is_finite_real, is_int, is_real, real_scalar, to_numpy
 
 __all__ = [
     "ACTION_BOX",
@@ -255,7 +255,7 @@ def _as_rng(rng, name: str = "rng") -> np.random.Generator:
     """A numpy Generator from a Generator or a non-negative int seed (ConfigError otherwise)."""
     if isinstance(rng, np.random.Generator):
         return rng
-    if not isinstance(rng, bool | np.bool_):
+    if rng is not None and not isinstance(rng, bool | np.bool_):  # None: fresh entropy, not reproducible
         try:
             return np.random.default_rng(rng)
         except (TypeError, ValueError):
@@ -369,11 +369,9 @@ def liquid_from_viscosity(viscosity_cst: float) -> Liquid:
     """
     if isinstance(viscosity_cst, Liquid):
         return viscosity_cst
-    try:
-        if isinstance(viscosity_cst, bool | np.bool_):
-            raise TypeError
-        cst = float(to_numpy(viscosity_cst))
-    except (TypeError, ValueError) as exc:
+    try:  # a number (or a one-value array/tensor): not a bool or a string such as "1_000"
+        cst = real_scalar(viscosity_cst, "viscosity")
+    except (OutOfDomainError, ShapeError) as exc:
         raise OutOfDomainError(f"viscosity must be a number in cSt, got {viscosity_cst!r}") from exc
     _check_viscosity(np.array([cst]))
     for liq in ALL_LIQUIDS:
