@@ -533,3 +533,36 @@ def test_training_data_progress_and_rig_checked_before_the_work():
     a = collect_training_data(n_points=30, seed=np.int64(5))
     b = collect_training_data(n_points=30, seed=np.random.default_rng(5))  # a generator stands for its seed
     assert np.array_equal(a.features, b.features)
+
+
+def test_an_active_strategy_given_a_belief_of_the_wrong_size_says_so(model):
+    from bayesense.active import make_strategy
+    from bayesense.gaussian import Gaussian
+
+    gp, box, first = model
+    s = make_strategy("active", box, first, gp=gp, num_steps=5)
+    with pytest.raises(ShapeError, match="the belief has 2 dim.*must have 1 dim"):
+        s.select(2, Gaussian.create([1.5, 0.0], torch.eye(2, dtype=F64)), torch.Generator().manual_seed(0))
+
+
+@pytest.mark.parametrize("shape", [(-1, 3), 5, (2.5, 3), (0, 3), (10**5, 10**5), (True, 3)])
+def test_action_grid_checks_its_shape(shape):
+    from bayesense.sim.bottle_data import action_grid
+
+    with pytest.raises(ConfigError, match="action grid"):
+        action_grid(shape)
+    assert action_grid((3, 2)).shape == (6, 2)
+
+
+def test_write_table_refuses_what_it_would_silently_change(tmp_path):
+    from bayesense.tables import numeric_column, read_table, write_table
+
+    for cols, err, match in (({"a": np.array(["x", "y"])}, ShapeError, "strings"),
+                             ({"a": np.array([1 + 2j])}, ShapeError, "complex"),
+                             ({"a": np.zeros((2, 3)), "b": np.arange(6)}, ShapeError, "1-D"),
+                             ({}, ConfigError, "one or more")):
+        with pytest.raises(err, match=match):
+            write_table(tmp_path / "w.csv", cols)
+    p = write_table(tmp_path / "w.csv", {"a": np.array([0.5, 1.5]), "n": np.array([1, 2]), "b": np.array([True, False])})
+    t = read_table(p)
+    assert numeric_column(t, "a").tolist() == [0.5, 1.5] and numeric_column(t, "b").tolist() == [1.0, 0.0]

@@ -281,3 +281,20 @@ def test_report_renders_in_headless_chromium(tmp_path, figs):
     red = ((img[..., 0] > 0.9) & (img[..., 1] < 0.1) & (img[..., 2] < 0.1)).mean()  # the embedded figures
     assert dark > 1e-4 and red > 1e-3, (dark, red)
     shutil.rmtree(tmp_path / "profile", ignore_errors=True)
+
+
+def test_write_report_checks_its_arguments_and_writes_strict_json(tmp_path):
+    import json as _json
+
+    from bayesense.errors import ConfigError
+    from bayesense.report import Section, write_report
+
+    sec = [Section("s", "text")]
+    for args in ((None, sec, {}), ("t", None, {}), ("t", sec, [1, 2]), ("t", [1], {})):
+        with pytest.raises(ConfigError):
+            write_report(tmp_path / "r", *args)
+    assert not (tmp_path / "r").exists()  # refused before any folder is made
+    write_report(tmp_path / "r", "t", sec, {"a": float("nan"), "b": [1.0, float("inf")], "c": 2.5})
+    text = (tmp_path / "r" / "config.json").read_text()
+    cfg = _json.loads(text, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert (cfg["a"], cfg["b"], cfg["c"]) == (None, [1.0, None], 2.5)

@@ -11,6 +11,7 @@ import base64
 import datetime as _dt
 import html
 import json
+import math
 import os
 import platform
 import re
@@ -110,6 +111,17 @@ def _previous_figures(out_dir: Path) -> dict[str, bytes]:
     return out
 
 
+def _strict_json(v):
+    """``v`` with every non-finite float (NaN, ±inf: not JSON) as None, recursively."""
+    if isinstance(v, float):
+        return v if math.isfinite(v) else None
+    if isinstance(v, dict):
+        return {k: _strict_json(x) for k, x in v.items()}
+    if isinstance(v, list | tuple):
+        return [_strict_json(x) for x in v]
+    return v
+
+
 def write_report(out_dir, title: str, sections: list[Section], config: dict, summary: str = "") -> Path:
     """Write ``out_dir/index.html`` plus the figures beside it; returns the index path.
 
@@ -120,9 +132,17 @@ def write_report(out_dir, title: str, sections: list[Section], config: dict, sum
     is first written into a temporary folder on the same file system, so a failure there leaves
     ``out_dir`` as it was; the index goes in last.
     """
+    from .errors import ConfigError
     from .io import is_write_failure, make_folders, remove_folders, write_failure
     from .outputs import check_output_dir, install
 
+    if not isinstance(title, str) or not isinstance(summary, str):
+        raise ConfigError(f"a report's title and summary must be strings, got {title!r} and {summary!r}")
+    if not isinstance(sections, list | tuple) or not all(isinstance(x, Section) for x in sections):
+        raise ConfigError(f"a report's sections must be a list of report.Section, got {sections!r}")
+    if not isinstance(config, dict):
+        raise ConfigError(f"a report's config must be a dict (written as config.json), got {type(config).__name__}")
+    config = _strict_json(config)  # NaN/inf are not JSON: null, as a JSON reader expects
     out_dir = check_output_dir(out_dir, "report folder", report_files_ok(), probe=False, describe=REPORT_DESCRIBE)
     old_figs = _previous_figures(out_dir)
     exists = out_dir.is_dir()

@@ -18,7 +18,7 @@ from pathlib import Path
 import numpy as np
 
 from .checks import is_finite_real
-from .errors import ConfigError, DataFileError
+from .errors import ConfigError, DataFileError, ShapeError
 
 N_VISCOSITY_FEATURES = 11
 
@@ -544,12 +544,24 @@ def write_table(path, columns: dict[str, np.ndarray], source: str = "") -> Path:
     comment ``# bayesense <version>: <source>`` (:func:`read_table` skips leading ``#`` lines; pandas:
     ``pd.read_csv(path, comment="#")``), a Parquet file's schema metadata holds it under ``bayesense``.
     """
+    from .checks import real_array, to_numpy
     from .io import atomic_file
     from .outputs import TABLE_MARK, table_marker
 
     path = Path(path)
+    if not isinstance(columns, dict) or not columns:
+        raise ConfigError(f"write_table needs a dict of one or more named columns, got {columns!r}")
     names = list(columns)
-    arrs = [np.asarray(columns[n]).reshape(-1) for n in names]
+
+    def column(k) -> np.ndarray:  # integer and boolean columns as int64 (0/1), the rest real numbers
+        a = np.asarray(to_numpy(columns[k]))
+        return a.astype(np.int64) if a.dtype.kind in "iub" else real_array(a, f"column {k!r}")  # no strings, complex
+
+    arrs = [column(k) for k in names]
+    flat = [k for k, a in zip(names, arrs, strict=True) if a.ndim != 1]
+    if flat:
+        raise ShapeError(f"column {flat[0]!r} must be 1-D (one value per row), got shape "
+                         f"{arrs[names.index(flat[0])].shape}")
     n = {a.size for a in arrs}
     if len(n) != 1:
         raise DataFileError(f"columns have different lengths: { {k: a.size for k, a in zip(names, arrs, strict=True)} }")

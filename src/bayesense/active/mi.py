@@ -136,8 +136,12 @@ class InformationObjective:
         cov = as_tensor(belief_cov, name="belief cov")
         if cov.shape != (Du, Du) and not (Du == 1 and cov.dim() < 2 and cov.numel() == 1):  # (Du, Du); a scalar for Du 1
             raise ShapeError(f"belief_cov must be ({Du}, {Du}) for a mean of {Du} value(s), got shape {tuple(cov.shape)}")
-        if box is not None and getattr(box, "dim", None) != D - Du:
-            raise ShapeError(f"box must be an ActionBox over the model's {D - Du} action dim(s), got {box!r}")
+        if box is not None and not isinstance(getattr(box, "dim", None), int):
+            raise ConfigError(f"box must be an ActionBox, got {box!r}")
+        if box is not None and box.dim != D - Du:
+            raise ShapeError(f"the belief has {Du} dim(s) and the box {box.dim} action dim(s), but the sensor model "
+                             f"has {D} inputs: with this box the belief must have {D - box.dim} dim(s) (the hidden "
+                             "parameter's)")
         with torch.no_grad():
             m, c = belief_mean.detach(), cov.detach().reshape(Du, Du)
             if bool(torch.isfinite(m).all()) and bool(torch.isfinite(c).all()):

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bayesense.checks import check_seed
+from bayesense.checks import check_seed, is_int
 from bayesense.errors import ConfigError, ShapeError
 from bayesense.features.tactile import RunNormalizer, features_from_texels
 from bayesense.sim.bottle import (
@@ -73,8 +73,12 @@ class TrainingData:
 
 
 def action_grid(shape: tuple[int, int] = DEFAULT_GRID_SHAPE) -> np.ndarray:
-    """(nf * na, 2) grid over :data:`ACTION_BOX`, frequency-major."""
-    nf, na = shape
+    """(nf * na, 2) grid over :data:`ACTION_BOX`, frequency-major (at most 10**7 points)."""
+    if not (isinstance(shape, tuple | list) and len(shape) == 2 and all(is_int(k) and k >= 1 for k in shape)):
+        raise ConfigError(f"the action grid's shape must be two ints >= 1 (frequencies, angles), got {shape!r}")
+    nf, na = (int(k) for k in shape)
+    if nf * na > 10**7:
+        raise ConfigError(f"an action grid of {nf} x {na} = {nf * na:,} points is more than 10,000,000")
     (flo, fhi), (alo, ahi) = ACTION_BOX
     F, A = np.meshgrid(np.linspace(flo, fhi, nf), np.linspace(alo, ahi, na), indexing="ij")
     return np.column_stack([F.ravel(), A.ravel()])
