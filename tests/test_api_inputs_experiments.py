@@ -643,16 +643,6 @@ def test_cli_shows_a_warning_as_one_line(gp, tmp_path, capsys, monkeypatch):
     assert "ExtrapolationWarning" not in err and ".py:" not in err  # not Python's path:line form
 
 
-def test_estimator_stops_at_max_steps_and_keeps_its_belief(gp, feats, monkeypatch):
-    monkeypatch.setattr(V, "MAX_STEPS", 3)
-    est = ViscosityEstimator(model=gp, strategy="random", steps=3)
-    for a, y in zip(ACTIONS, feats, strict=True):
-        e = est.update(a, y)
-    with pytest.raises(ConfigError, match="3 updates"):
-        est.update(ACTIONS[0], feats[0])
-    assert est.step_count == 3 and float(est.belief.mean[0]) == e.mean
-
-
 @pytest.mark.parametrize("y", ["abc", np.float64(1.0), np.ones((2, 2, 11)) / 11, [True] + [False] * 10])
 def test_check_band_powers_refuses_what_is_not_a_vector_or_rows_of_numbers(y):
     with pytest.raises(ShapeError):

@@ -402,15 +402,16 @@ def test_action_box_refuses_strings_and_bools_as_bounds(lo, hi):
     assert ActionBox(np.array([0.3, -25.0]), torch.tensor([1.1, 25.0], dtype=F64)).upper == (1.1, 25.0)
 
 
-@pytest.mark.parametrize("tol", [float("nan"), 1e6, 0.02, -1e-3, "a", True])
+@pytest.mark.parametrize("tol", [float("nan"), 1e6, 1.5, -1e-3, "a", True])
 def test_box_validate_refuses_a_bad_edge_tolerance(model, tol):
     """A NaN or huge tol once let any action through, clamped onto the edge."""
     _, box, _ = model
     with pytest.raises(ConfigError, match="tol"):
         box.validate([50.0, 400.0], tol=tol)
     with pytest.raises(OutOfDomainError):
-        box.validate([50.0, 400.0], tol=0.01)
+        box.validate([50.0, 400.0], tol=0.05)
     assert box.validate([1.1 + 1e-4, 0.0], tol=1e-3).tolist() == [1.1, 0.0]  # 1e-4 Hz is within 0.1 % of 0.8 Hz
+    assert box.validate([1.1 + 1e-4, 0.0], tol=torch.tensor(1e-3)).tolist() == [1.1, 0.0]  # a 0-d tensor too
 
 
 def test_box_grid_refuses_a_grid_too_large_to_build(model):
@@ -450,7 +451,8 @@ def test_information_objective_refuses_loose_shapes_and_bools(model):
     with pytest.raises(ShapeError, match=r"\(1, 1\)"):
         InformationObjective(gp, [1.5], [[1.0, 0.0]])
     with pytest.raises(ShapeError, match="vector"):
-        InformationObjective(gp, [[1.5]], [[1.0]])
+        InformationObjective(gp, [[1.5], [2.0]], [[1.0]])
+    assert torch.equal(InformationObjective(gp, [[1.5]], [[1.0]])(x), ref)  # one row (1, Du) is the vector
     with pytest.raises(ShapeError, match="uncertain_dims"):
         InformationObjective(gp, [1.5], [[1.0]], uncertain_dims=0)
     with pytest.raises(ShapeError, match="real numbers"):
@@ -494,7 +496,7 @@ def test_scoring_grid_for_refuses_a_non_model_or_bad_dims(model):
         scoring_grid_for(gp, box, action_dims=[7, 8])
 
 
-def test_strategies_refuse_bad_steps_and_steps_past_their_plan(model):
+def test_strategies_refuse_bad_steps_and_go_on_past_their_plan(model):
     from bayesense.active import make_strategy
 
     gp, box, first = model
@@ -502,13 +504,13 @@ def test_strategies_refuse_bad_steps_and_steps_past_their_plan(model):
     for name in ("random", "grid", "frequency"):
         s = make_strategy(name, box, first, 5)
         for step in (0, -1, 2.5, True, "2"):
-            with pytest.raises(ConfigError, match="step must be an int"):
+            with pytest.raises(ConfigError, match="step must be an integer"):
                 s.select(step, None, g)
-        assert s.select(5, None, g).action.shape == (2,)  # the plan's last step
-    for name in ("grid", "frequency"):
-        with pytest.raises(ConfigError, match="past the plan"):
-            make_strategy(name, box, first, 5).select(6, None, g)
-    assert make_strategy("random", box, first, 5).select(6, None, g).action.shape == (2,)  # no plan to leave
+    grid, freq = make_strategy("grid", box, first, 5), make_strategy("frequency", box, first, 5)
+    assert torch.equal(grid.select(2.0, None, g).action, grid.select(2, None, g).action)  # an integral float
+    # past the plan: the grid starts its serpentine again, the frequency sweep stays at the top
+    assert torch.equal(grid.select(6, None, g).action, grid.select(2, None, g).action)
+    assert freq.select(9, None, g).action.tolist() == freq.select(5, None, g).action.tolist() == [1.1, 0.0]
 
 
 @pytest.mark.parametrize("seed", [-1, 1.5, "3", None, True])
@@ -563,6 +565,11 @@ def test_write_table_refuses_what_it_would_silently_change(tmp_path):
                              ({}, ConfigError, "one or more")):
         with pytest.raises(err, match=match):
             write_table(tmp_path / "w.csv", cols)
-    p = write_table(tmp_path / "w.csv", {"a": np.array([0.5, 1.5]), "n": np.array([1, 2]), "b": np.array([True, False])})
+    p = write_table(tmp_path / "w.csv", {"a": np.array([0.5, 1.5]), "n": np.array([1, 2]), "b": np.array([True, False]),
+                                          "v": np.array([[2.0], [3.0]])})  # a column vector (n, 1) is one column
     t = read_table(p)
     assert numeric_column(t, "a").tolist() == [0.5, 1.5] and numeric_column(t, "b").tolist() == [1.0, 0.0]
+    assert numeric_column(t, "v").tolist() == [2.0, 3.0]
+    pq = pytest.importorskip("pyarrow.parquet")
+    q = write_table(tmp_path / "w.parquet", {"t": np.array([1.0, 2.0], dtype=np.float32)})
+    assert str(pq.read_table(q).schema.field("t").type) == "float"  # float32 stays float32

@@ -102,8 +102,11 @@ def test_inducing_init_validation_and_hyperparameters_refuse_booleans(data):
         GPHyper.create([True, True], 1.0, 0.1)
     with pytest.raises(ShapeError, match="real numbers"):
         GPHyper(torch.tensor([True, True]), T(1.0), T(0.1), T([0.0]))
+    h = GPHyper(T([1.0]), 1.0, np.float64(0.1), [0.0])  # numbers and arrays are taken as float64 tensors
+    assert all(isinstance(getattr(h, k), torch.Tensor) and getattr(h, k).dtype == torch.float64
+               for k in ("lengthscale", "signal_var", "noise_var", "mean_const"))
     with pytest.raises(ShapeError, match="real numbers"):
-        GPHyper(T([1.0]), 1.0, T(0.1), T([0.0]))  # a number: GPHyper.create converts, the raw constructor does not
+        GPHyper(T([1.0]), True, T(0.1), T([0.0]))
 
 
 # ------------------------------------------------------------------------------------------------

@@ -217,7 +217,7 @@ def log_path(tmp_path_factory, rec):
 
 
 @pytest.mark.parametrize("rate", ["25", True, np.bool_(True), False, None, float("nan"), float("inf"), 0, -25.0,
-                                  1 + 0j, [25.0], np.array([25.0])])
+                                  1 + 0j, [25.0], np.array([25.0, 30.0])])
 def test_read_log_refuses_a_rate_that_is_not_a_real_number_of_hz(log_path, rate):
     with pytest.raises(ConfigError, match=r"rate_hz must be a finite real number of Hz > 0"):
         SD.read_log(log_path, rate_hz=rate)

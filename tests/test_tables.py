@@ -179,6 +179,12 @@ def test_parquet_round_trip_and_errors(tmp_path):
         numeric_column(t, "u")
     with pytest.raises(DataFileError, match="column 'b' holds booleans"):
         numeric_column(t, "b")
+    # decimal columns (Parquet from SQL or Spark) are numbers
+    import decimal
+
+    pq.write_table(pa.table({"d": pa.array([decimal.Decimal("1.25"), decimal.Decimal("-3.5")], type=pa.decimal128(6, 2))}),
+                   tmp_path / "dec.pq")
+    np.testing.assert_array_equal(numeric_column(read_table(tmp_path / "dec.pq"), "d"), [1.25, -3.5])
     pq.write_table(pa.table({"x": pa.array([], type=pa.float64())}), tmp_path / "empty.parquet")
     with pytest.raises(DataFileError, match="no data rows"):
         read_table(tmp_path / "empty.parquet")

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 
 import torch
 
-from .errors import ConfigError, ShapeError
+from .errors import ShapeError
 from .gaussian import as_tensor, check_finite
 
 
@@ -126,7 +126,6 @@ class ViscosityEstimator:
             ShapeError: not 2 action values or not E observation values. NonFiniteError: NaN/inf.
             OutOfDomainError: an action outside the model's box, or an observation that is not
                 normalized band powers (:func:`bayesense.experiments.viscosity.check_band_powers`).
-            ConfigError: the run already had :data:`~bayesense.experiments.viscosity.MAX_STEPS` updates.
 
         Warns:
             ExtrapolationWarning: the belief's mean left the θ range the rig and model cover
@@ -134,9 +133,6 @@ class ViscosityEstimator:
         """
         from .experiments import viscosity as V
 
-        if self.step_count >= V.MAX_STEPS:
-            raise ConfigError(f"this run has had {V.MAX_STEPS} updates, the most one belief takes (each distinct "
-                              "action adds 11 values to it); start a new estimator with this belief as its prior")
         a = as_tensor(action, name="action").detach()
         if a.shape not in ((2,), (1, 2)):
             raise ShapeError(f"action must be 2 values (frequency_hz, angle_deg), shape (2,) or (1, 2), got shape "

@@ -6,15 +6,23 @@ mean and ``(*batch, D, D)`` for a covariance.
 
 from __future__ import annotations
 
+import reprlib
 import warnings
 from dataclasses import dataclass
 
+import numpy as np
 import torch
 
 from .checks import as_int, real_array
 from .errors import ConfigError, NonFiniteError, NotPSDError, NumericalWarning, ShapeError
 
 DEFAULT_DTYPE = torch.float64
+
+
+def rounding_rtol(dtype: torch.dtype) -> float:
+    """Relative size of rounding in a matrix of ``dtype`` that a check must let pass: 1e-8 for
+    float64, 64 ulps (7.6e-6) for float32, whose rounding alone is ~1.2e-7."""
+    return max(1e-8, 64 * torch.finfo(dtype).eps)
 
 
 def as_tensor(x, dtype: torch.dtype = DEFAULT_DTYPE, name: str = "array") -> torch.Tensor:
@@ -26,12 +34,30 @@ def as_tensor(x, dtype: torch.dtype = DEFAULT_DTYPE, name: str = "array") -> tor
             raise ShapeError(f"{name} must hold real numbers, got a tensor of {x.dtype}")
         t = x.to(dtype) if x.dtype != dtype else x
     else:
-        a = real_array(x, name)  # ShapeError for strings, None, ragged lists, bools, complex
-        try:
-            t = torch.as_tensor(a, dtype=dtype)
-        except (TypeError, ValueError, RuntimeError) as exc:
+        if isinstance(x, np.ndarray):
+            x = real_array(x, name)  # ShapeError naming what it holds (bools, complex, strings)
+        elif isinstance(x, str | bytes):
+            raise ShapeError(f"{name} must hold real numbers, got a string {reprlib.repr(x)}")
+        elif _holds_bool_or_complex(x):
+            raise ShapeError(f"{name} must hold real numbers, got booleans or complex numbers in {reprlib.repr(x)}")
+        try:  # lists may hold tensors (with gradients), numpy scalars, Decimals: torch converts them
+            t = torch.as_tensor(x, dtype=dtype)
+        except (TypeError, ValueError, RuntimeError) as exc:  # e.g. strings, ragged lists
             raise ShapeError(f"{name} could not be converted to a numeric array: {exc}") from exc
     return t
+
+
+def _holds_bool_or_complex(x) -> bool:
+    """A bool or complex scalar, or a (nested) list/tuple holding one (or a bool/complex tensor or array)."""
+    if isinstance(x, bool | np.bool_ | complex | np.complexfloating):
+        return True
+    if isinstance(x, torch.Tensor):
+        return x.dtype == torch.bool or x.is_complex()
+    if isinstance(x, np.ndarray):
+        return x.dtype.kind in "bc"
+    if isinstance(x, list | tuple):
+        return any(_holds_bool_or_complex(v) for v in x)
+    return False
 
 
 def check_finite(x: torch.Tensor, name: str = "array") -> torch.Tensor:
@@ -292,13 +318,13 @@ class Gaussian:
 
     def _psd_sqrt(self) -> torch.Tensor:
         """A square root of a singular PSD covariance; eigenvalues below zero by more than rounding
-        (``1e-8·max|λ|`` of the matrix) raise :class:`NotPSDError` instead of being clipped to 0."""
+        (:func:`rounding_rtol` ``·max|λ|`` of the matrix) raise :class:`NotPSDError` instead of being clipped to 0."""
         check_finite(self.cov, "Gaussian covariance")
         evals, evecs = torch.linalg.eigh(symmetrize(self.cov))
         ev = evals.detach()
         top = ev.abs().amax(-1)
         worst = (ev.amin(-1) / top.clamp_min(torch.finfo(ev.dtype).tiny)).amin()
-        if float(worst) < -1e-8:
+        if float(worst) < -rounding_rtol(ev.dtype):
             raise NotPSDError(
                 f"Gaussian covariance has a negative eigenvalue ({float(worst):.3g} × its largest |eigenvalue|); "
                 "expected a positive semi-definite covariance (build beliefs with Gaussian.create to validate them)"

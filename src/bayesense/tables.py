@@ -10,14 +10,16 @@ CSV is read with the standard library (no extra dependency); Parquet needs ``pya
 from __future__ import annotations
 
 import csv
+import decimal
 import math
+import numbers
 import re
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from .checks import is_finite_real
+from .checks import real_scalar
 from .errors import ConfigError, DataFileError, ShapeError
 
 N_VISCOSITY_FEATURES = 11
@@ -149,8 +151,8 @@ def numeric_column(table: Table, name: str, *, allow_nan: bool = False) -> np.nd
             try:
                 if isinstance(v, str):
                     out[i] = _number(v.strip())
-                elif isinstance(v, int | float | np.integer | np.floating) and not isinstance(v, bool | np.bool_):
-                    out[i] = float(v)
+                elif isinstance(v, numbers.Real | decimal.Decimal) and not isinstance(v, bool | np.bool_):
+                    out[i] = float(v)  # ints, floats, numpy scalars, Fractions, Parquet decimals
                 else:
                     raise ValueError(v)
             except (TypeError, ValueError, OverflowError):
@@ -164,7 +166,10 @@ def numeric_column(table: Table, name: str, *, allow_nan: bool = False) -> np.nd
 
 def check_rate(table: Table, rate_hz: float, time_col: str = "time_s", rel_tol: float = 0.02) -> float:
     """If the file has a time column, check its spacing equals 1/rate (returns the rate used)."""
-    rate_ok = is_finite_real(rate_hz) and float(rate_hz) > 0  # not a bool or a string
+    try:  # a number (or a 0-d array/tensor, a Fraction): not a bool or a string
+        rate_ok = math.isfinite(r := real_scalar(rate_hz, "the sample rate", ConfigError)) and r > 0
+    except (ConfigError, ShapeError):
+        rate_ok = False
     if not rate_ok:
         raise ConfigError(f"the sample rate must be a finite number > 0 Hz, got {rate_hz!r}")
     if time_col not in table.columns:
@@ -350,7 +355,10 @@ def _check_times(table: Table, t: np.ndarray, starts, ends, rate_hz: float, name
 def check_frame_rate(rate_hz) -> float:
     from .features.tactile import BAND_HZ
 
-    r = float(rate_hz) if is_finite_real(rate_hz) else math.nan  # not a bool or a string
+    try:  # a number (or a 0-d array/tensor, a Fraction): not a bool or a string
+        r = real_scalar(rate_hz, "the frame rate", ConfigError)
+    except (ConfigError, ShapeError):
+        r = math.nan
     if not (math.isfinite(r) and r > 2 * BAND_HZ[1]):
         raise ConfigError(f"the frame rate must be a number > {2 * BAND_HZ[1]:g} Hz (Nyquist above the "
                           f"{BAND_HZ[1]:g} Hz band edge), got {rate_hz!r}")
@@ -553,9 +561,13 @@ def write_table(path, columns: dict[str, np.ndarray], source: str = "") -> Path:
         raise ConfigError(f"write_table needs a dict of one or more named columns, got {columns!r}")
     names = list(columns)
 
-    def column(k) -> np.ndarray:  # integer and boolean columns as int64 (0/1), the rest real numbers
+    def column(k) -> np.ndarray:  # integer and boolean columns as int64 (0/1), floats as they are
         a = np.asarray(to_numpy(columns[k]))
-        return a.astype(np.int64) if a.dtype.kind in "iub" else real_array(a, f"column {k!r}")  # no strings, complex
+        if a.ndim == 2 and a.shape[1] == 1:  # a column vector (n, 1) is one column
+            a = a.reshape(-1)
+        if a.dtype.kind in "iub":
+            return a.astype(np.int64)
+        return a if a.dtype.kind == "f" else real_array(a, f"column {k!r}")  # no strings or complex values
 
     arrs = [column(k) for k in names]
     flat = [k for k, a in zip(names, arrs, strict=True) if a.ndim != 1]

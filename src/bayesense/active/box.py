@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..checks import is_finite_real, is_int, real_scalar
+from ..checks import is_int, real_scalar
 from ..errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 from ..gaussian import as_tensor, check_finite
 
@@ -26,7 +26,7 @@ def edge_tolerance(lower, upper) -> np.ndarray:
     return np.maximum(1e-9 * (hi - lo), 4 * _F32_EPS * np.maximum(np.abs(lo), np.abs(hi)))
 
 
-MAX_EDGE_TOL = 0.01  # validate(tol=...): at most 1 % of a dim's span is "on the edge"
+MAX_EDGE_TOL = 1.0  # validate(tol=...): at most a whole span outside counts as "on the edge"
 MAX_GRID_POINTS = 10**7  # grid(): 160 MB of float64 actions in 2-D
 
 
@@ -98,9 +98,15 @@ class ActionBox:
         :func:`edge_tolerance` (a float32 1.1 Hz is on the edge), else that fraction of each
         dim's span (0: strictly inside or on the box).
         """
-        if tol is not None and not (is_finite_real(tol) and 0.0 <= tol <= MAX_EDGE_TOL):
-            raise ConfigError(f"tol must be a number in [0, {MAX_EDGE_TOL:g}] (a fraction of each dim's span within "
-                              f"which a value just outside is put on the edge), got {tol!r}")
+        if tol is not None:
+            try:
+                t = real_scalar(tol, "tol", ConfigError)  # a number or a 0-d array/tensor; not a bool or string
+            except (ConfigError, ShapeError):
+                t = math.nan
+            if not 0.0 <= t <= MAX_EDGE_TOL:  # NaN fails too (it once let every action through)
+                raise ConfigError(f"tol must be a number in [0, {MAX_EDGE_TOL:g}] (a fraction of each dim's span "
+                                  f"within which a value just outside is put on the edge), got {tol!r}")
+            tol = t
         x = as_tensor(x, name=name)
         if x.shape[-1:] != (self.dim,):
             raise ShapeError(f"{name} must end in {self.dim} values {self.names}; got shape {tuple(x.shape)}")

@@ -16,7 +16,7 @@ import math
 import torch
 
 from ..errors import ConfigError, NotPSDError, OutOfDomainError, ShapeError
-from ..gaussian import as_tensor, check_finite, cholesky, symmetrize
+from ..gaussian import as_tensor, check_finite, cholesky, rounding_rtol, symmetrize
 
 # a belief mean this many (belief-widened) lengthscales from every pseudo-input is where the sensor
 # model has no data: every kernel weight underflows and the objective is 0 for every action
@@ -66,7 +66,7 @@ def gaussian_mi(belief_cov: torch.Tensor, C: torch.Tensor, S: torch.Tensor) -> t
         check_finite(t, name)
     for t, name in ((belief_cov, "belief_cov"), (S, "S")):  # Cholesky would read the lower triangle only
         asym = float((t - t.transpose(-1, -2)).detach().abs().amax())
-        if asym > 1e-8 * max(1.0, float(t.detach().diagonal(dim1=-2, dim2=-1).abs().amax())):
+        if asym > rounding_rtol(t.dtype) * max(1.0, float(t.detach().diagonal(dim1=-2, dim2=-1).abs().amax())):
             raise NotPSDError(f"{name} is not symmetric (max |A - A^T| = {asym:.3e}); expected a covariance matrix")
     with torch.no_grad():
         Sd, Cd, Bd = S.detach(), C.detach(), belief_cov.detach()
@@ -120,8 +120,9 @@ class InformationObjective:
         if not (hasattr(gp, "partial_moments") and hasattr(params, "support") and hasattr(params, "lengthscale")):
             raise ConfigError(f"gp must be a bayesense sensor model (a GP), got {gp!r}")
         belief_mean = as_tensor(belief_mean, name="belief mean")
-        if belief_mean.dim() > 1:
-            raise ShapeError(f"belief mean must be a vector (Du,), got shape {tuple(belief_mean.shape)}")
+        if belief_mean.dim() > 2 or (belief_mean.dim() == 2 and belief_mean.shape[0] != 1):  # (Du,) or a (1, Du) row
+            raise ShapeError(f"belief mean must be a vector (Du,) or one row (1, Du), got shape "
+                             f"{tuple(belief_mean.shape)}")
         belief_mean = belief_mean.reshape(-1)
         Du = belief_mean.shape[0]
         D = int(params.support.shape[-1])

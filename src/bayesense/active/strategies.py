@@ -19,7 +19,7 @@ from typing import ClassVar
 
 import torch
 
-from ..checks import is_int
+from ..checks import as_int, is_int
 from ..errors import ConfigError, ShapeError
 from ..gaussian import Gaussian
 from .box import ActionBox
@@ -71,7 +71,6 @@ class Strategy:
     # whether select() reads the belief; when not, a run may choose every action before its first
     # recording (the same actions: the generator is the only other input)
     adaptive: ClassVar[bool] = False
-    planned: ClassVar[bool] = False  # its actions spread over num_steps (no step past them)
 
     def __post_init__(self) -> None:
         if not isinstance(self.box, ActionBox):
@@ -88,16 +87,17 @@ class Strategy:
     def select(self, step: int, belief: Gaussian, generator: torch.Generator) -> Selection:
         """Next action at 1-based ``step`` given the current ``belief``.
 
+        Past ``num_steps``, the grid strategy starts its serpentine again and the frequency
+        strategy stays at the top frequency.
+
         Raises:
-            ConfigError: ``step`` not an int >= 1, or, for a strategy that plans its actions over
-            ``num_steps`` (grid, frequency), a step past the plan.
+            ConfigError: ``step`` not an integer >= 1 (an integral float such as 2.0 is one).
         """
         t0 = time.perf_counter()
-        if not (is_int(step) and step >= 1):
-            raise ConfigError(f"step must be an int >= 1 (1-based), got {step!r}")
-        if self.planned and step > self.num_steps:
-            raise ConfigError(f"the {self.name} strategy plans its actions over {self.num_steps} steps; step {step} "
-                              f"is past the plan (make it with num_steps >= {step})")
+        k = as_int(step)
+        if k is None or k < 1:
+            raise ConfigError(f"step must be an integer >= 1 (1-based), got {step!r}")
+        step = k
         if step == 1:
             x = torch.tensor(self.first_action, dtype=torch.float64)
             return Selection(x, (time.perf_counter() - t0) * 1e3)
@@ -121,7 +121,6 @@ class GridStrategy(Strategy):
     """A grid of ``num_steps - 1`` (rounded up to a rectangle) points visited in serpentine order."""
 
     name: str = field(default="grid", init=False)
-    planned: ClassVar[bool] = True
 
     def points(self) -> torch.Tensor:
         n = max(1, self.num_steps - 1)
@@ -149,7 +148,6 @@ class FrequencyStrategy(Strategy):
     """Frequency increasing linearly from the box's low to high end over steps 2..num_steps; φ = 0."""
 
     name: str = field(default="frequency", init=False)
-    planned: ClassVar[bool] = True
 
     def _select(self, step, belief, generator, t0):
         n = max(1, self.num_steps - 1)

@@ -302,11 +302,16 @@ def read_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColumns | Non
 
 
 def _check_rate_hz(rate_hz) -> float:
-    """The sample rate as a float: a real number of Hz, finite and > 0 (not a bool, a string or an array)."""
-    if not (is_finite_real(rate_hz) and float(rate_hz) > 0):
+    """The sample rate as a float: a real number of Hz (a 0-d array or a Fraction too), finite and > 0
+    (not a bool, a string or an array of several values)."""
+    try:
+        r = real_scalar(rate_hz, "rate_hz", ConfigError)
+    except (ConfigError, ShapeError):
+        r = math.nan
+    if not (math.isfinite(r) and r > 0):
         raise ConfigError(f"rate_hz must be a finite real number of Hz > 0 (e.g. 25.0; not a bool or a "
                           f"string), got {type(rate_hz).__name__}: {rate_hz!r}"[:300])
-    return float(rate_hz)
+    return r
 
 
 def read_training_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColumns | None = None,

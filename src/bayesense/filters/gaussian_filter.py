@@ -44,7 +44,7 @@ from dataclasses import dataclass
 import torch
 
 from ..errors import ConfigError, NonFiniteError, NotPSDError, NumericalWarning, ShapeError
-from ..gaussian import Gaussian, check_finite, check_psd, cholesky, joseph_update, symmetrize
+from ..gaussian import Gaussian, check_finite, check_psd, cholesky, joseph_update, rounding_rtol, symmetrize
 from ._sequence import (
     check_inputs_fit,
     check_missing_policy,
@@ -172,7 +172,7 @@ def repair_covariance(cov: Tensor, bad: Tensor | None = None) -> Tensor:
 
 def _refuse_indefinite_input(cov: Tensor) -> None:
     """On the slow (repair) path only: raise :class:`NotPSDError` when the belief covariance handed in
-    has a clearly negative eigenvalue (below ``-1e-8·max|λ|``), which a repair would hide. The filters'
+    has a clearly negative eigenvalue (below ``-rounding_rtol·max|λ|``: 1e-8 in float64), which a repair would hide. The filters'
     own beliefs are positive definite (checked by a Cholesky each step), so this only refuses a bad
     belief given to a pure step."""
     c = cov.detach()
@@ -180,7 +180,7 @@ def _refuse_indefinite_input(cov: Tensor) -> None:
         return  # NaN/inf: the NonFiniteError of the step reports it
     ev = torch.linalg.eigvalsh(symmetrize(c))
     worst = float((ev.amin(-1) / ev.abs().amax(-1).clamp_min(torch.finfo(ev.dtype).tiny)).amin())
-    if worst < -1e-8:
+    if worst < -rounding_rtol(ev.dtype):
         raise NotPSDError(f"the belief covariance handed to the filter step has a negative eigenvalue ({worst:.3g} × "
                           "its largest |eigenvalue|); expected a positive semi-definite covariance (validate beliefs "
                           "with Gaussian.create, or filter with run / GaussianFilter)")

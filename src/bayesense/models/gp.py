@@ -69,8 +69,12 @@ class GPHyper:
     mean_const: torch.Tensor
 
     def __post_init__(self):
-        """Checked like :meth:`create` (tensors of real numbers, finite, lengthscales and signal
-        variance > 0, noise >= 0); build from numbers or arrays with :meth:`create`."""
+        """Checked like :meth:`create` (real numbers, finite, lengthscales and signal variance > 0,
+        noise >= 0); numbers and arrays are taken as float64 tensors (:meth:`create` also reshapes)."""
+        for name in ("lengthscale", "signal_var", "noise_var", "mean_const"):
+            v = getattr(self, name)
+            if not isinstance(v, torch.Tensor):
+                object.__setattr__(self, name, as_tensor(v, name=f"GPHyper.{name}"))  # no bools, strings
         _check_hyper_types(self)
         _check_hyper_values(self)
 
