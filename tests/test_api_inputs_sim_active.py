@@ -573,3 +573,21 @@ def test_write_table_refuses_what_it_would_silently_change(tmp_path):
     pq = pytest.importorskip("pyarrow.parquet")
     q = write_table(tmp_path / "w.parquet", {"t": np.array([1.0, 2.0], dtype=np.float32)})
     assert str(pq.read_table(q).schema.field("t").type) == "float"  # float32 stays float32
+
+
+def test_the_shared_option_checks():
+    """checks.real_or_nan (what the time-cap, tol and rate checks read a number with) and
+    checks.check_callback (every progress / on_step option)."""
+    from fractions import Fraction
+
+    from bayesense.checks import check_callback, real_or_nan
+
+    for v, want in ((2, 2.0), (np.float32(0.5), 0.5), (torch.tensor(0.25), 0.25), (np.array([3.0]), 3.0),
+                    (Fraction(1, 4), 0.25)):
+        assert real_or_nan(v) == want
+    for v in (True, "1", None, [1.0], np.array([1.0, 2.0]), 1 + 0j):
+        assert math.isnan(real_or_nan(v))
+    check_callback(None)
+    check_callback(print)
+    with pytest.raises(ConfigError, match="on_step must be a callable taking a StepRecord or None, got int: 3"):
+        check_callback(3, "on_step", "taking a StepRecord")

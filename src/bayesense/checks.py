@@ -103,6 +103,22 @@ def real_scalar(v, name: str, err: type = OutOfDomainError) -> float:
     raise err(f"{name} must be a real number, got {v!r}")
 
 
+def real_or_nan(v) -> float:
+    """:func:`real_scalar`'s number, or NaN for what is not one real number (a bool, a string, None,
+    an array of several values): for an option check that then tests the range, NaN failing it."""
+    try:
+        return real_scalar(v, "value", ConfigError)
+    except (ConfigError, ShapeError):
+        return math.nan
+
+
+def check_callback(fn, name: str = "progress", takes: str = "advance(n)") -> None:
+    """A callback option: a callable or None (ConfigError otherwise), checked before any work, since
+    it is first called after some."""
+    if fn is not None and not callable(fn):
+        raise ConfigError(f"{name} must be a callable {takes} or None, got {type(fn).__name__}: {fn!r}"[:300])
+
+
 def check_seed(seed, name: str = "seed") -> int:
     """A seed: an integer in 0 … 2**63 - 1 (numpy's and torch's generators both take it)."""
     n = as_int(seed)

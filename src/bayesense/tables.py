@@ -19,7 +19,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .checks import real_scalar
+from .checks import real_or_nan
 from .errors import ConfigError, DataFileError, ShapeError
 
 N_VISCOSITY_FEATURES = 11
@@ -166,11 +166,8 @@ def numeric_column(table: Table, name: str, *, allow_nan: bool = False) -> np.nd
 
 def check_rate(table: Table, rate_hz: float, time_col: str = "time_s", rel_tol: float = 0.02) -> float:
     """If the file has a time column, check its spacing equals 1/rate (returns the rate used)."""
-    try:  # a number (or a 0-d array/tensor, a Fraction): not a bool or a string
-        rate_ok = math.isfinite(r := real_scalar(rate_hz, "the sample rate", ConfigError)) and r > 0
-    except (ConfigError, ShapeError):
-        rate_ok = False
-    if not rate_ok:
+    r = real_or_nan(rate_hz)  # a number (or a 0-d array/tensor, a Fraction): not a bool or a string
+    if not (math.isfinite(r) and r > 0):
         raise ConfigError(f"the sample rate must be a finite number > 0 Hz, got {rate_hz!r}")
     if time_col not in table.columns:
         return rate_hz
@@ -355,10 +352,7 @@ def _check_times(table: Table, t: np.ndarray, starts, ends, rate_hz: float, name
 def check_frame_rate(rate_hz) -> float:
     from .features.tactile import BAND_HZ
 
-    try:  # a number (or a 0-d array/tensor, a Fraction): not a bool or a string
-        r = real_scalar(rate_hz, "the frame rate", ConfigError)
-    except (ConfigError, ShapeError):
-        r = math.nan
+    r = real_or_nan(rate_hz)  # a number (or a 0-d array/tensor, a Fraction): not a bool or a string
     if not (math.isfinite(r) and r > 2 * BAND_HZ[1]):
         raise ConfigError(f"the frame rate must be a number > {2 * BAND_HZ[1]:g} Hz (Nyquist above the "
                           f"{BAND_HZ[1]:g} Hz band edge), got {rate_hz!r}")

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from ..checks import is_int, real_scalar
+from ..checks import is_int, real_or_nan, real_scalar
 from ..errors import ConfigError, NonFiniteError, OutOfDomainError, ShapeError
 from ..gaussian import as_tensor, check_finite
 
@@ -99,10 +99,7 @@ class ActionBox:
         dim's span (0: strictly inside or on the box).
         """
         if tol is not None:
-            try:
-                t = real_scalar(tol, "tol", ConfigError)  # a number or a 0-d array/tensor; not a bool or string
-            except (ConfigError, ShapeError):
-                t = math.nan
+            t = real_or_nan(tol)  # a number or a 0-d array/tensor; not a bool or a string
             if not 0.0 <= t <= MAX_EDGE_TOL:  # NaN fails too (it once let every action through)
                 raise ConfigError(f"tol must be a number in [0, {MAX_EDGE_TOL:g}] (a fraction of each dim's span "
                                   f"within which a value just outside is put on the edge), got {tol!r}")

@@ -209,13 +209,10 @@ class OptimizeResult:
 
 def check_time_cap(value, name: str = "time_cap_s", unit: str = "seconds", positive: bool = False) -> float:
     """A search's wall-clock cap: a number ≥ 0 (> 0 with ``positive``; ``math.inf``: no cap)."""
-    from ..checks import real_scalar
-    from ..errors import ConfigError, ShapeError
+    from ..checks import real_or_nan
+    from ..errors import ConfigError
 
-    try:  # a number, or a 0-d / one-value array or tensor; not a bool, a string or None
-        v = real_scalar(value, name, ConfigError)
-    except (ConfigError, ShapeError):
-        v = math.nan
+    v = real_or_nan(value)  # a number, or a 0-d / one-value array or tensor; not a bool, a string or None
     if math.isnan(v) or v < 0 or (positive and v == 0):
         raise ConfigError(f"{name} must be a number of {unit} {'>' if positive else '>='} 0 (inf: no cap), "
                           f"got {value!r}")

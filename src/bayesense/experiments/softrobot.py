@@ -61,6 +61,7 @@ from .. import __version__
 from ..checks import (
     MAX_SEED,
     as_int,
+    check_callback,
     check_seed,
     is_finite_real,
     is_int,
@@ -437,9 +438,7 @@ def _check_models(models) -> None:
 
 def _check_progress(progress, what: str = "1 per unit of work") -> None:
     """``progress`` must be a callable or None; refused before any work (it is first called after some)."""
-    if progress is not None and not callable(progress):
-        raise ConfigError(f"progress must be a callable (called with {what}) or None, got "
-                          f"{type(progress).__name__}: {progress!r}"[:300])
+    check_callback(progress, takes=f"(called with {what})")
 
 
 def _pf_seed(seed: int, k: int) -> int:

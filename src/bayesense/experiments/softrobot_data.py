@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..checks import as_int, check_seed, is_finite_real, real_array, real_scalar
+from ..checks import as_int, check_seed, is_finite_real, real_array, real_or_nan, real_scalar
 from ..errors import ConfigError, DataFileError, ShapeError
 from ..sim.pneunet import Run, run
 from ..sim.pneunet_data import N_EPOCHS, SAMPLE_RATE_HZ, TEST_OFFSETS, collect_training_data, test_signals
@@ -304,10 +304,7 @@ def read_log(path, *, rate_hz: float = SAMPLE_RATE_HZ, columns: LogColumns | Non
 def _check_rate_hz(rate_hz) -> float:
     """The sample rate as a float: a real number of Hz (a 0-d array or a Fraction too), finite and > 0
     (not a bool, a string or an array of several values)."""
-    try:
-        r = real_scalar(rate_hz, "rate_hz", ConfigError)
-    except (ConfigError, ShapeError):
-        r = math.nan
+    r = real_or_nan(rate_hz)
     if not (math.isfinite(r) and r > 0):
         raise ConfigError(f"rate_hz must be a finite real number of Hz > 0 (e.g. 25.0; not a bool or a "
                           f"string), got {type(rate_hz).__name__}: {rate_hz!r}"[:300])

@@ -27,7 +27,7 @@ import torch
 
 from .. import __version__
 from ..active import ActionBox, InformationObjective, make_strategy
-from ..checks import check_seed, is_finite_real, is_int, real_scalar, to_numpy
+from ..checks import check_callback, check_seed, is_finite_real, is_int, real_scalar, to_numpy
 from ..errors import (
     ConfigError,
     InsufficientDataError,
@@ -164,8 +164,7 @@ def train_sensor_model(
     check_kind(kind)
     seed = check_seed(seed)
     valid_fraction = check_valid_fraction(valid_fraction)
-    if progress is not None and not callable(progress):
-        raise ConfigError(f"progress must be a callable advance(n) or None, got {progress!r}")
+    check_callback(progress)
     if data is not None:
         from ..tables import read_viscosity_training
 
@@ -1055,8 +1054,7 @@ def check_liquid(viscosity_cst: float, density_kg_m3: float | None = None, rig=N
 
 
 def _check_callback(on_step) -> None:
-    if on_step is not None and not callable(on_step):
-        raise ConfigError(f"on_step must be a callable taking a StepRecord (or None), got {type(on_step).__name__}")
+    check_callback(on_step, "on_step", "taking a StepRecord")
 
 
 def _check_columns(columns, reader) -> dict:

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from bayesense.checks import check_seed, is_int
+from bayesense.checks import check_callback, check_seed, is_int
 from bayesense.errors import ConfigError, ShapeError
 from bayesense.features.tactile import RunNormalizer, features_from_texels
 from bayesense.sim.bottle import (
@@ -115,8 +115,7 @@ def collect_training_data(n_points: int = 5070, seed: int | np.random.Generator 
         raise ConfigError(f"n_points ({n_points}) must be a multiple of the number of liquids ({len(liqs)})")
     if len(grid_shape) != 2 or min(grid_shape) < 2:
         raise ConfigError(f"grid_shape must be two ints >= 2, got {grid_shape!r}")
-    if progress is not None and not callable(progress):
-        raise ConfigError(f"progress must be a callable advance(n) or None, got {progress!r}")
+    check_callback(progress)
     if rig is not None and not isinstance(rig, BottleRig):
         raise ConfigError(f"rig must be a BottleRig or None, got {type(rig).__name__}")
     if not isinstance(seed, np.random.Generator):
